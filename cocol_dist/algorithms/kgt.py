@@ -1,0 +1,44 @@
+"""K-GT: local SGD with gradient-tracking corrections (experiment-spec §2.4).
+
+Round k on robot i, with γ = lr, T local steps, outer step α:
+
+    z ← xᵢᵏ;  T times:  z ← z − γ (∇Lᵢ(z; batch) + cᵢ)
+    yᵢ = (xᵢᵏ − z) / (T γ)                               (average corrected gradient)
+    cᵢ ← cᵢ − yᵢ + Σⱼ wᵢⱼ yⱼ
+    xᵢᵏ⁺¹ = Σⱼ wᵢⱼ (xⱼᵏ − T γ α yⱼ)                      (= Σⱼ wᵢⱼ zⱼ for α = 1)
+
+cᵢ⁰ = 0 (the reference's init_grads has no effect). Sent per round: yᵢ and xᵢ − Tγα yᵢ (2 vectors).
+"""
+from __future__ import annotations
+
+import torch
+
+from .base import Algorithm, clone, positive, positive_int
+
+
+class KGT(Algorithm):
+    name = "kgt"
+    hyperparameters = {
+        "local_steps": positive_int("T, local SGD steps per round (t_local)", 5),
+        "outer_lr": positive("α, outer step size (alpha)", 1.0),
+    }
+    default_inner = "sgd"
+    state_names = ("anchor", "correction")
+
+    def on_round_start(self, theta, grad):
+        self.anchor = clone(theta)
+        if self.correction is None:
+            self.correction = torch.zeros_like(theta)
+
+    def local_update(self, theta, grad):
+        self.ctx.inner_step(grad + self.correction)
+
+    def on_round_end(self, theta):
+        step = self.steps_per_round() * self.ctx.hp("lr")
+        y = (self.anchor - theta) / step
+        y_mixed, x_mixed = self.ctx.exchange([y, self.anchor - step * self.ctx.hp("outer_lr") * y]).mix()
+        self.correction += y_mixed - y
+        theta.copy_(x_mixed)
+
+    def vectors_per_round(self):
+        return 2

@@ -1,0 +1,302 @@
+"""`DecentralizedOptimizer`: a drop-in `torch.optim.Optimizer` whose step is one local step of a
+decentralized algorithm; the algorithm decides when a communication round happens.
+
+The model's parameters are re-pointed into one flat contiguous buffer at construction, so the
+algorithms work on a single vector θ and a message is one buffer, with no copy per parameter tensor.
+"""
+from __future__ import annotations
+
+import itertools
+from typing import Callable, Dict, Iterable, Optional
+
+import torch
+
+from . import topology as topo
+from .algorithms import ALGORITHMS, Algorithm
+from .network import ALGORITHM, MONITOR, ByteCounter, HEADER_BYTES, ProcessGroupNetwork
+from .rounds import RoundPlanner, uniform_weights
+
+INNER_OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}
+_channels = itertools.count()  # one message channel per optimizer, in creation order (same on every rank)
+_default_network: Optional[ProcessGroupNetwork] = None
+
+
+def default_network() -> ProcessGroupNetwork:
+    """The network over the default process group, shared by every optimizer of this process
+    (it holds no per-group state but rank, size and reusable buffers)."""
+    global _default_network
+    import torch.distributed as dist
+    if (_default_network is None or not dist.is_initialized()
+            or (_default_network.rank, _default_network.world_size) != (dist.get_rank(), dist.get_world_size())):
+        _default_network = ProcessGroupNetwork()
+    return _default_network
+
+
+class DecentralizedOptimizer(torch.optim.Optimizer):
+    """Run one robot's side of CoCoL, DiNNO, DSGT, K-GT, DSGD or an all-reduce baseline.
+
+    Args:
+        params: the model's parameters (or param groups; each group may have its own `lr`).
+        algorithm: "cocol", "dinno", "dsgt", "kgt", "dsgd" or "allreduce".
+        topology: a networkx graph on nodes 0..N-1 (static) or a callable `round -> graph`.
+        lr: step size of the local steps (Adam/SGD learning rate; DSGT's α; K-GT's γ).
+        inner: local optimizer for the local steps, "adam", "adamw" or "sgd" (algorithm default).
+        inner_options: extra keyword arguments for the inner optimizer (betas, momentum, ...).
+        reset_inner: start the inner optimizer afresh every round (the reference code does for CoCoL
+            and DiNNO), or keep its moments across rounds.
+        weights: mixing rule `graph -> N×N matrix`; Metropolis–Hastings by default.
+        tracking_gradient: CoCoL only, "reuse" (default) or "fresh" (needs `step(closure)`).
+        network: the exchange backend; the default process group's by default.
+        **hyperparameters: the algorithm's own (e.g. local_steps, mu, rho, rho_scaling, outer_lr).
+    """
+
+    def __init__(self, params: Iterable, algorithm: str = "cocol", topology=None, lr: float = 5e-3, *,
+                 inner: Optional[str] = None, inner_options: Optional[dict] = None,
+                 reset_inner: Optional[bool] = None, weights: Optional[Callable] = None,
+                 network: Optional[ProcessGroupNetwork] = None, tracking_gradient: Optional[str] = None,
+                 **hyperparameters):
+        if algorithm not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {sorted(ALGORITHMS)}")
+        cls = ALGORITHMS[algorithm]
+        unknown = set(hyperparameters) - set(cls.hyperparameters)
+        if unknown:
+            raise TypeError(f"unknown hyperparameter(s) {sorted(unknown)} for algorithm {algorithm!r} "
+                            f"(it takes lr and {sorted(cls.hyperparameters) or 'nothing else'})")
+        defaults = {"lr": lr, **{k: h.default for k, h in cls.hyperparameters.items()}, **hyperparameters}
+        super().__init__(params, defaults)
+        self._check_hyperparameters(cls)
+
+        self.network = network if network is not None else default_network()
+        self.rank, self.world_size = self.network.rank, self.network.world_size
+        self.channel = next(_channels)
+        self.counter = ByteCounter()
+        if cls.all_to_all:
+            self.planner = RoundPlanner(topo.complete(self.world_size), self.world_size, self.rank,
+                                        weights=uniform_weights)
+        else:
+            self.planner = RoundPlanner(topology, self.world_size, self.rank, weights=weights)
+
+        self._flatten_parameters()
+        self.inner_name = inner if inner is not None else cls.default_inner
+        if self.inner_name is not None and self.inner_name not in INNER_OPTIMIZERS:
+            raise ValueError(f"unknown inner optimizer {inner!r}; choose one of {sorted(INNER_OPTIMIZERS)}")
+        if self.inner_name is None and inner is not None:
+            raise ValueError(f"{algorithm} takes no inner optimizer")
+        self.reset_inner_each_round = cls.default_reset_inner if reset_inner is None else bool(reset_inner)
+        self._inner_options = dict(inner_options or {})
+        self._inner = self._make_inner()
+
+        options = {} if tracking_gradient is None else {"tracking_gradient": tracking_gradient}
+        if options and "tracking_gradient" not in cls.options:
+            raise TypeError(f"tracking_gradient applies to cocol only, not {algorithm!r}")
+        self.algorithm: Algorithm = cls(self, **options)
+        self.algorithm_name = algorithm
+        self.round, self.local_step, self.steps, self.gradient_evaluations = 0, 0, 0, 0
+        self._closure = None
+
+    # -- construction helpers ---------------------------------------------------------------------
+    def _check_hyperparameters(self, cls) -> None:
+        for i, group in enumerate(self.param_groups):
+            lr = group["lr"]
+            if not isinstance(lr, (int, float)) or not lr > 0:
+                raise ValueError(f"lr must be a positive number, got {lr!r} (param group {i})")
+            for name, h in cls.hyperparameters.items():
+                value = group[name]
+                try:
+                    ok = h.check(value)
+                except (TypeError, ValueError):
+                    ok = False
+                if not ok:
+                    raise ValueError(f"{cls.name}: {name} {h.requirement}, got {value!r} (param group {i})")
+            if i and group.get("local_steps") != self.param_groups[0].get("local_steps"):
+                raise ValueError("local_steps must be the same in every param group (rounds are global)")
+
+    def _flatten_parameters(self) -> None:
+        params = [p for g in self.param_groups for p in g["params"]]
+        if not params:
+            raise ValueError("DecentralizedOptimizer got no parameters")
+        dtype, device = params[0].dtype, params[0].device
+        for i, p in enumerate(params):
+            if p.dtype != dtype or p.device != device:
+                raise ValueError(f"all parameters must share one dtype and device (parameter {i} is {p.dtype} "
+                                 f"on {p.device}, parameter 0 is {dtype} on {device})")
+        self.numel = sum(p.numel() for p in params)
+        self.flat = torch.empty(self.numel, dtype=dtype, device=device)
+        self._flat_grad = torch.zeros_like(self.flat)
+        self._segments = []  # (group, slice) — a group's parameters are contiguous in the buffer
+        offset = 0
+        with torch.no_grad():
+            for group in self.param_groups:
+                start = offset
+                for p in group["params"]:
+                    view = self.flat[offset:offset + p.numel()].view_as(p)
+                    view.copy_(p)
+                    p.data = view  # the parameter now lives in the flat buffer
+                    offset += p.numel()
+                self._segments.append((group, slice(start, offset)))
+        self._params = params
+        self._pointers = [p.data_ptr() for p in params]
+
+    def _make_inner(self):
+        if self.inner_name is None:
+            return None
+        # One flat segment per param group, so per-group learning rates keep working.
+        self._inner_tensors = [self.flat[s] for _, s in self._segments]
+        groups = [{"params": [t], "lr": g["lr"]} for t, (g, _) in zip(self._inner_tensors, self._segments)]
+        try:
+            return INNER_OPTIMIZERS[self.inner_name](groups, **self._inner_options)
+        except TypeError as exc:
+            raise TypeError(f"inner optimizer {self.inner_name!r} rejected inner_options "
+                            f"{self._inner_options}: {exc}") from None
+
+    # -- the context algorithms see ---------------------------------------------------------------
+    def hp(self, name: str):
+        """A hyperparameter's current value: a float, or a per-entry vector if param groups differ."""
+        values = [g[name] for g, _ in self._segments]
+        if all(v == values[0] for v in values):
+            return values[0]
+        out = torch.empty_like(self.flat)
+        for (g, s) in self._segments:
+            out[s] = g[name]
+        return out
+
+    def inner_step(self, direction: torch.Tensor) -> None:
+        for t, (g, s), inner_group in zip(self._inner_tensors, self._segments, self._inner.param_groups):
+            t.grad = direction[s]
+            inner_group["lr"] = g["lr"]  # follow lr schedulers acting on our param_groups
+        self._inner.step()
+        for t in self._inner_tensors:
+            t.grad = None
+
+    def reset_inner(self) -> None:
+        if self._inner is not None and self.reset_inner_each_round:
+            self._inner.state.clear()
+
+    def plan(self):
+        return self.planner.plan(self.round)
+
+    def degree(self) -> int:
+        return self.plan().degree
+
+    def exchange(self, vectors):
+        return self.network.exchange(vectors, self.plan(), self.counter, ALGORITHM, self.channel)
+
+    def fresh_gradient(self) -> torch.Tensor:
+        if self._closure is None:
+            raise RuntimeError(f"rank {self.rank}, round {self.round}: tracking_gradient='fresh' evaluates a "
+                               "gradient at the mixed parameters: call opt.step(closure) with a closure that "
+                               "zeroes the gradients, computes the loss on a fresh batch and calls backward()")
+        with torch.enable_grad():
+            self._closure()
+        return self._gather_gradient().clone()
+
+    # -- torch.optim.Optimizer API ----------------------------------------------------------------
+    def _gather_gradient(self) -> torch.Tensor:
+        for i, (p, ptr) in enumerate(zip(self._params, self._pointers)):
+            if p.data_ptr() != ptr:
+                raise RuntimeError(f"rank {self.rank}: parameter {i} (shape {tuple(p.shape)}) no longer lives in "
+                                   "the optimizer's flat buffer — was the model moved (.to/.cuda) or p.data "
+                                   "replaced after the optimizer was built? Build the optimizer last.")
+        grads = [p.grad for p in self._params]
+        if all(g is None for g in grads):
+            raise RuntimeError(f"rank {self.rank}, round {self.round}: step() found no gradients; "
+                               "call loss.backward() before opt.step()")
+        self.gradient_evaluations += 1
+        torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
+                   for g, p in zip(grads, self._params)], out=self._flat_grad)
+        return self._flat_grad
+
+    @torch.no_grad()
+    def step(self, closure: Optional[Callable] = None):
+        """One local step on the gradient in `.grad`; communicates when the algorithm's round ends.
+
+        With a closure, it is called first (as in torch.optim) and again whenever the algorithm needs a
+        fresh gradient (CoCoL's tracking_gradient="fresh")."""
+        loss = None
+        self._closure = closure
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        grad = self._gather_gradient()
+        alg, theta = self.algorithm, self.flat
+        if self.local_step == 0:
+            alg.on_round_start(theta, grad)
+        alg.local_update(theta, grad)
+        self.local_step += 1
+        self.steps += 1
+        if self.local_step == alg.steps_per_round():
+            alg.on_round_end(theta)
+            self.round += 1
+            self.local_step = 0
+        self._closure = None
+        return loss
+
+    @property
+    def round_completed(self) -> bool:
+        """True right after a step that finished a communication round."""
+        return self.local_step == 0 and self.steps > 0
+
+    def stats(self) -> Dict:
+        """Counters of this rank: rounds, steps, gradients and the bytes handed to the wire.
+
+        bytes_* include a fixed header of `header_bytes_per_message` bytes per message; payload_bytes_*
+        are the flat vectors alone. `monitor` holds evaluation traffic sent through `gather`."""
+        out = {"algorithm": self.algorithm_name, "rank": self.rank, "world_size": self.world_size,
+               "round": self.round, "local_step": self.local_step, "steps": self.steps,
+               "gradient_evaluations": self.gradient_evaluations, "numel": self.numel,
+               "dtype": str(self.flat.dtype).replace("torch.", ""),
+               "vectors_per_round": self.algorithm.vectors_per_round(),
+               "gradients_per_round": self.algorithm.gradients_per_round()}
+        out.update(self.counter.summary(ALGORITHM))
+        last = self.round - 1
+        out["bytes_sent_last_round"] = self.counter.sent_in_round[ALGORITHM].get(last, 0)
+        monitor = self.counter.summary(MONITOR)
+        out["monitor"] = {k: monitor[k] for k in ("bytes_sent", "bytes_received", "messages_sent")}
+        return out
+
+    def gather(self, vector: torch.Tensor, dst: int = 0):
+        """Collect `vector` from every rank on `dst` (a list in rank order there, None elsewhere),
+        counted as monitoring traffic, not algorithm traffic."""
+        return self.network.gather(vector, self.counter, round=self.round, dst=dst, purpose=MONITOR,
+                                   channel=1_000_000 + self.channel)
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        state["decentralized"] = {
+            "algorithm": self.algorithm_name, "rank": self.rank, "world_size": self.world_size,
+            "numel": self.numel, "round": self.round, "local_step": self.local_step, "steps": self.steps,
+            "gradient_evaluations": self.gradient_evaluations,
+            "algorithm_state": self.algorithm.state_dict(),
+            "options": {name: getattr(self.algorithm, name) for name in self.algorithm.options},
+            "inner": None if self._inner is None else self._inner.state_dict(),
+            "bytes": self.counter.state_dict(),
+        }
+        return state
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        state_dict = dict(state_dict)
+        extra = state_dict.pop("decentralized", None)
+        if extra is None:
+            raise ValueError("not a DecentralizedOptimizer state_dict (no 'decentralized' entry)")
+        expected = {"algorithm": self.algorithm_name, "rank": self.rank, "world_size": self.world_size,
+                    "numel": self.numel}
+        for key, mine in expected.items():
+            if extra[key] != mine:
+                raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra[key]!r}, this optimizer "
+                                 f"has {key}={mine!r}")
+        super().load_state_dict(state_dict)
+        for k in ("round", "local_step", "steps", "gradient_evaluations"):
+            setattr(self, k, extra[k])
+        for name, value in extra.get("options", {}).items():
+            setattr(self.algorithm, name, value)
+        self.algorithm.load_state_dict(extra["algorithm_state"])
+        if self._inner is not None and extra["inner"] is not None:
+            self._inner.load_state_dict(extra["inner"])
+        self.counter.load_state_dict(extra["bytes"])
+
+    def __repr__(self) -> str:
+        return (f"DecentralizedOptimizer(algorithm={self.algorithm_name!r}, rank={self.rank}/{self.world_size}, "
+                f"numel={self.numel}, inner={self.inner_name!r}, round={self.round})")
+
+
+__all__ = ["DecentralizedOptimizer", "INNER_OPTIMIZERS", "HEADER_BYTES"]

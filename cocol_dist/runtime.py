@@ -1,0 +1,89 @@
+"""Process-group lifecycle: one robot = one OS process in a torch.distributed group.
+
+`init()` reads torchrun's environment (RANK, WORLD_SIZE, MASTER_ADDR, MASTER_PORT). Run outside torchrun,
+it starts a world of one robot on loopback, so a script also works as plain `python script.py`.
+"""
+from __future__ import annotations
+
+import datetime
+import os
+import socket
+
+import torch
+import torch.distributed as dist
+
+DEFAULT_TIMEOUT_S = 120.0
+_TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
+
+
+class RuntimeNotInitialized(RuntimeError):
+    pass
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def init(backend: str = "gloo", timeout: float = DEFAULT_TIMEOUT_S, threads: int | None = 1,
+         init_method: str | None = None, rank: int | None = None, world_size: int | None = None) -> None:
+    """Join (or create) the robots' process group.
+
+    backend: "gloo" (default; CPU tensors, TCP) or "nccl".
+    timeout: seconds a robot waits for a neighbour's message before failing with an error that names it.
+    threads: torch intra-op threads per robot process (1 by default: N robots share a small machine).
+    init_method/rank/world_size: explicit rendezvous (tests); otherwise torchrun's environment is used.
+    """
+    if dist.is_initialized():
+        return
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    if timeout is None or timeout <= 0:
+        raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
+    kwargs = dict(backend=backend, timeout=datetime.timedelta(seconds=float(timeout)))
+    if init_method is not None:
+        kwargs.update(init_method=init_method, rank=rank, world_size=world_size)
+    else:
+        present = [v for v in _TORCHRUN_VARS if v in os.environ]
+        if not present:  # plain `python script.py`: a team of one
+            kwargs.update(init_method=f"tcp://127.0.0.1:{_free_port()}", rank=0, world_size=1)
+        elif len(present) < len(_TORCHRUN_VARS):
+            missing = sorted(set(_TORCHRUN_VARS) - set(present))
+            raise RuntimeError(f"cd.init(): environment has {present} but lacks {missing}; "
+                               "start robots with `torchrun --nproc_per_node N script.py`")
+    dist.init_process_group(**kwargs)
+    _STATE["timeout"] = float(timeout)
+
+
+_STATE = {"timeout": DEFAULT_TIMEOUT_S}
+
+
+def timeout() -> float:
+    """Seconds a robot waits for a neighbour before raising."""
+    return _STATE["timeout"]
+
+
+def is_initialized() -> bool:
+    return dist.is_initialized()
+
+
+def _require():
+    if not dist.is_initialized():
+        raise RuntimeNotInitialized("the process group is not initialised: call cocol_dist.init() first")
+
+
+def rank() -> int:
+    _require()
+    return dist.get_rank()
+
+
+def world_size() -> int:
+    _require()
+    return dist.get_world_size()
+
+
+def shutdown() -> None:
+    """Leave the process group (safe to call twice)."""
+    if dist.is_initialized():
+        dist.destroy_process_group()
