@@ -1,0 +1,178 @@
+"""DecentralizedOptimizer as a torch.optim.Optimizer: resume, schedulers, param groups, clear errors."""
+import pytest
+import torch
+
+import cocol_dist as cd
+from harness import run_group
+from workers import least_squares_run
+
+N = 4
+RESUME_CASES = {
+    "cocol": {"local_steps": 3, "inner": "adam", "reset_inner": False},  # Adam moments must survive
+    "dinno": {"local_steps": 2},
+    "dsgt": {},
+    "kgt": {"local_steps": 3},
+    "dsgd": {"inner": "sgd", "inner_options": {"momentum": 0.9}},
+    "allreduce": {},
+}
+
+
+def _interrupted_and_straight(rank, n, phase, saved):
+    out = {}
+    for alg, opts in RESUME_CASES.items():
+        cfg = {"algorithm": alg, "lr": 0.05, "rounds": 9, "options": opts, "topology": "random"}
+        if phase == "straight":
+            out[alg] = least_squares_run(rank, n, cfg)["snapshots"][-1]
+        elif phase == "first":
+            # stop in the middle of a round (7 steps), keep what a user would save
+            res = least_squares_run(rank, n, {**cfg, "stop_after": 7})
+            out[alg] = {"theta": res["theta"], "optimizer": res["optimizer"]}
+        else:
+            out[alg] = least_squares_run(rank, n, {**cfg, "resume": saved[rank][alg]})["snapshots"][-1]
+    return out
+
+
+def test_state_dict_round_trip_resumes_the_same_trajectory_in_fresh_processes():
+    straight = run_group(_interrupted_and_straight, N, "straight", None, timeout=120)
+    saved = run_group(_interrupted_and_straight, N, "first", None, timeout=120)
+    saved = [torch.load(_roundtrip(s), weights_only=False) for s in saved]  # through a real file
+    resumed = run_group(_interrupted_and_straight, N, "second", saved, timeout=120)
+    for rank in range(N):
+        for alg in RESUME_CASES:
+            assert torch.allclose(resumed[rank][alg], straight[rank][alg], atol=1e-13, rtol=0), alg
+
+
+def _roundtrip(obj):
+    import io
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    buf.seek(0)
+    return buf
+
+
+def _scheduled(rank, n):
+    # One robot, DSGD with SGD inner: θ after each step must follow the scheduler's lr exactly.
+    theta = torch.nn.Parameter(torch.ones(3, dtype=torch.float64))
+    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 0.5 ** step)
+    values = []
+    for _ in range(4):
+        opt.zero_grad()
+        theta.sum().backward()  # gradient of ones
+        opt.step()
+        sched.step()
+        values.append(float(theta[0]))
+    return values, opt.param_groups[0]["lr"]
+
+
+def test_lr_scheduler_drives_the_local_steps():
+    values, lr = run_group(_scheduled, 1)[0]
+    expected, x = [], 1.0
+    for k in range(4):
+        x -= 0.1 * 0.5 ** k
+        expected.append(x)
+    assert values == pytest.approx(expected, abs=1e-15)
+    assert lr == pytest.approx(0.1 * 0.5 ** 4)
+
+
+def _groups(rank, n):
+    a = torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))
+    b = torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))
+    opt = cd.DecentralizedOptimizer([{"params": [a], "lr": 0.1}, {"params": [b], "lr": 0.01}],
+                                    algorithm="cocol", topology=cd.topology.ring(n), inner="sgd", mu=0.0)
+    opt.zero_grad()
+    (a.sum() + b.sum()).backward()
+    opt.step()
+    return a.detach().clone(), b.detach().clone(), opt.numel, a.data_ptr() - opt.flat.data_ptr()
+
+
+def test_param_groups_keep_their_own_learning_rates_in_one_flat_buffer():
+    a, b, numel, offset = run_group(_groups, 1)[0]
+    assert torch.allclose(a, torch.full((2,), -0.1, dtype=torch.float64))
+    assert torch.allclose(b, torch.full((3,), -0.01, dtype=torch.float64))
+    assert numel == 5 and offset == 0  # parameters live in the optimizer's flat buffer
+
+
+def _errors(rank, n):
+    p = lambda: [torch.nn.Parameter(torch.zeros(3))]
+    ring = cd.topology.ring(n)
+    cases = {
+        "unknown algorithm": lambda: cd.DecentralizedOptimizer(p(), algorithm="adamw", topology=ring),
+        "size": lambda: cd.DecentralizedOptimizer(p(), topology=cd.topology.ring(n + 1)),
+        "disconnected": lambda: cd.DecentralizedOptimizer(p(), topology=_two_pairs()),
+        "lr": lambda: cd.DecentralizedOptimizer(p(), topology=ring, lr=0.0),
+        "negative mu": lambda: cd.DecentralizedOptimizer(p(), topology=ring, mu=-1.0),
+        "local_steps": lambda: cd.DecentralizedOptimizer(p(), topology=ring, local_steps=0),
+        "unknown hyperparameter": lambda: cd.DecentralizedOptimizer(p(), algorithm="dsgt", topology=ring, mu=0.1),
+        "no topology": lambda: cd.DecentralizedOptimizer(p(), algorithm="cocol"),
+        "inner": lambda: cd.DecentralizedOptimizer(p(), topology=ring, inner="lbfgs"),
+        "tracking option": lambda: cd.DecentralizedOptimizer(p(), topology=ring, tracking_gradient="sometimes"),
+    }
+    messages = {}
+    for name, make in cases.items():
+        try:
+            make()
+            messages[name] = None
+        except Exception as exc:  # noqa: BLE001 - the test inspects type and message
+            messages[name] = (type(exc).__name__, str(exc))
+    # errors raised by step()
+    theta = torch.nn.Parameter(torch.zeros(3))
+    opt = cd.DecentralizedOptimizer([theta], topology=ring, tracking_gradient="fresh")
+    messages["fresh without closure"] = _raises(lambda: (theta.sum().backward(), opt.step()))
+    opt2 = cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(3))], topology=ring)
+    messages["no gradient"] = _raises(opt2.step)
+    model = torch.nn.Linear(2, 1)
+    opt3 = cd.DecentralizedOptimizer(model.parameters(), topology=ring)
+    model.weight.data = torch.zeros(1, 2)
+    model(torch.ones(1, 2)).sum().backward()
+    messages["moved"] = _raises(opt3.step)
+    return messages
+
+
+def _raises(fn):
+    try:
+        fn()
+    except Exception as exc:  # noqa: BLE001
+        return type(exc).__name__, str(exc)
+    return None
+
+
+def _two_pairs():
+    import networkx as nx
+    g = nx.Graph()
+    g.add_nodes_from(range(4))
+    g.add_edges_from([(0, 1), (2, 3)])
+    return g
+
+
+def test_bad_input_gets_one_clear_error():
+    m = run_group(_errors, 4)[0]
+    expect = {
+        "unknown algorithm": ("ValueError", "unknown algorithm 'adamw'"),
+        "size": ("TopologyError", "5 nodes but world size is 4"),
+        "disconnected": ("TopologyError", "disconnected (components: [[0, 1], [2, 3]])"),
+        "lr": ("ValueError", "lr must be a positive number, got 0.0"),
+        "negative mu": ("ValueError", "cocol: mu must be >= 0, got -1.0"),
+        "local_steps": ("ValueError", "local_steps must be an integer >= 1"),
+        "unknown hyperparameter": ("TypeError", "unknown hyperparameter(s) ['mu'] for algorithm 'dsgt'"),
+        "no topology": ("TopologyError", "a topology is required"),
+        "inner": ("ValueError", "unknown inner optimizer 'lbfgs'"),
+        "tracking option": ("ValueError", "tracking_gradient must be one of ['reuse', 'fresh']"),
+        "fresh without closure": ("RuntimeError", "tracking_gradient='fresh' evaluates a gradient"),
+        "no gradient": ("RuntimeError", "step() found no gradients"),
+        "moved": ("RuntimeError", "no longer lives in the optimizer's flat buffer"),
+    }
+    for case, (kind, text) in expect.items():
+        assert m[case] is not None, f"{case}: no error raised"
+        assert m[case][0] == kind and text in m[case][1], (case, m[case])
+
+
+def test_load_state_dict_rejects_a_checkpoint_of_another_configuration():
+    def worker(rank, n):
+        theta = torch.nn.Parameter(torch.zeros(3))
+        a = cd.DecentralizedOptimizer([theta], algorithm="cocol", topology=cd.topology.ring(n))
+        b = cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(3))], algorithm="dinno",
+                                      topology=cd.topology.ring(n))
+        return _raises(lambda: b.load_state_dict(a.state_dict()))
+    kind, msg = run_group(worker, 2)[0]
+    assert kind == "ValueError" and "saved with algorithm='cocol', this optimizer has algorithm='dinno'" in msg
