@@ -153,6 +153,9 @@ class ProcessGroupNetwork:
         self.rank = dist.get_rank(group)
         self.world_size = dist.get_world_size(group)
         self.timeout = float(timeout if timeout is not None else runtime.timeout())
+        # gloo moves CPU tensors; NCCL moves CUDA tensors. Messages are staged on the backend's device.
+        nccl = dist.get_backend(group) == "nccl"
+        self.device = torch.device("cuda", torch.cuda.current_device()) if nccl else torch.device("cpu")
         self._send_buffers: Dict[tuple, torch.Tensor] = {}
         self._recv_buffers: Dict[tuple, torch.Tensor] = {}
 
@@ -160,7 +163,7 @@ class ProcessGroupNetwork:
     def _buffer(self, pool: dict, key: tuple, numel: int, dtype: torch.dtype) -> torch.Tensor:
         buf = pool.get(key)
         if buf is None or buf.numel() != numel or buf.dtype != dtype:
-            buf = pool[key] = torch.empty(numel, dtype=dtype)
+            buf = pool[key] = torch.empty(numel, dtype=dtype, device=self.device)
         return buf
 
     def _wait(self, work, what: str, peer: int, round: int) -> None:
@@ -182,8 +185,7 @@ class ProcessGroupNetwork:
                                   f"(magic {h['magic']:#x})")
         if h["sender"] != peer or h["channel"] != channel:
             raise MessageMismatch(f"{me}, round {round}: expected a channel-{channel} message from rank {peer}, got "
-                                  f"channel {h['channel']} from rank {h['sender']} (optimizers created in a "
-                                  f"different order on different ranks?)")
+                                  f"channel {h['channel']} from rank {h['sender']}")
         if h["round"] != round:
             raise MessageMismatch(f"{me} is at round {round} but rank {peer} sent round {h['round']}: the robots "
                                   f"are out of step (different local_steps, or a robot resumed from another "
@@ -207,12 +209,13 @@ class ProcessGroupNetwork:
         sizes = [v.numel() for v in vectors]
         numel = sum(sizes)
         payload = self._buffer(self._send_buffers, (channel,), numel, dtype)
-        torch.cat([v.reshape(-1) for v in vectors], out=payload)
-        header = _header(channel, plan.round, self.rank, plan.graph_hash, numel, dtype)
+        for part, v in zip(torch.split(payload, sizes), vectors):
+            part.copy_(v.reshape(-1))
+        header = _header(channel, plan.round, self.rank, plan.graph_hash, numel, dtype).to(self.device)
         peers = plan.neighbors
         # Distinct tags per channel and per kind keep headers, payloads and optimizers apart.
         htag, ptag = 2 * channel, 2 * channel + 1
-        recv_headers = {j: torch.empty(len(HEADER_FIELDS), dtype=torch.int64) for j in peers}
+        recv_headers = {j: torch.empty(len(HEADER_FIELDS), dtype=torch.int64, device=self.device) for j in peers}
         header_recvs = {j: dist.irecv(recv_headers[j], j, group=self.group, tag=htag) for j in peers}
         sends = []
         for j in peers:
@@ -227,7 +230,7 @@ class ProcessGroupNetwork:
         received = {}
         for j, (buf, work) in payload_recvs.items():
             self._wait(work, "waiting for the payload from", j, plan.round)
-            received[j] = list(torch.split(buf, sizes))
+            received[j] = [part.to(v.device) for part, v in zip(torch.split(buf, sizes), vectors)]
         for j, work in sends:  # a buffer may only be reused once its isend has completed
             self._wait(work, "sending to", j, plan.round)
         nbytes = numel * payload.element_size()
@@ -238,13 +241,14 @@ class ProcessGroupNetwork:
                purpose: str = MONITOR, channel: int = 1_000_000) -> List[torch.Tensor] | None:
         """Collect one vector from every rank on `dst` (monitoring: metrics, consensus error).
         Returns the list in rank order on `dst`, None elsewhere."""
-        vector = vector.reshape(-1).contiguous()
+        home = vector.device
+        vector = vector.reshape(-1).contiguous().to(self.device)
         numel, dtype = vector.numel(), vector.dtype
         peers = tuple(j for j in range(self.world_size) if j != dst) if self.rank == dst else (dst,)
         htag, ptag = 2 * channel, 2 * channel + 1
         nbytes = numel * vector.element_size()
         if self.rank != dst:
-            header = _header(channel, round, self.rank, 0, numel, dtype)
+            header = _header(channel, round, self.rank, 0, numel, dtype).to(self.device)
             works = [dist.isend(header, dst, group=self.group, tag=htag),
                      dist.isend(vector, dst, group=self.group, tag=ptag)]
             for work in works:
@@ -252,13 +256,13 @@ class ProcessGroupNetwork:
             counter.record(purpose, round, {dst: nbytes}, {})
             return None
         out = [None] * self.world_size
-        out[dst] = vector.clone()
+        out[dst] = vector.clone().to(home)
         for j in peers:
-            hdr = torch.empty(len(HEADER_FIELDS), dtype=torch.int64)
+            hdr = torch.empty(len(HEADER_FIELDS), dtype=torch.int64, device=self.device)
             self._wait(dist.irecv(hdr, j, group=self.group, tag=htag), "waiting for monitoring data from", j, round)
             self._check_header(hdr, j, channel, round, 0, numel, dtype)
-            buf = torch.empty(numel, dtype=dtype)
+            buf = torch.empty(numel, dtype=dtype, device=self.device)
             self._wait(dist.irecv(buf, j, group=self.group, tag=ptag), "waiting for monitoring data from", j, round)
-            out[j] = buf
+            out[j] = buf.to(home)
         counter.record(purpose, round, {}, {j: nbytes for j in peers})
         return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 from typing import Callable, Dict, Iterable, Optional
 
+import psutil
 import torch
 
 from . import topology as topo
@@ -71,17 +72,19 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.channel = next(_channels)
         self.counter = ByteCounter()
         if cls.all_to_all:
+            if weights is not None:
+                raise ValueError(f"{algorithm} averages over all ranks with weights 1/N; it takes no weights=")
             self.planner = RoundPlanner(topo.complete(self.world_size), self.world_size, self.rank,
                                         weights=uniform_weights)
         else:
             self.planner = RoundPlanner(topology, self.world_size, self.rank, weights=weights)
 
         self._flatten_parameters()
+        if cls.default_inner is None and (inner is not None or inner_options or reset_inner is not None):
+            raise ValueError(f"{algorithm} takes no inner optimizer (its step is part of its equations)")
         self.inner_name = inner if inner is not None else cls.default_inner
         if self.inner_name is not None and self.inner_name not in INNER_OPTIMIZERS:
             raise ValueError(f"unknown inner optimizer {inner!r}; choose one of {sorted(INNER_OPTIMIZERS)}")
-        if self.inner_name is None and inner is not None:
-            raise ValueError(f"{algorithm} takes no inner optimizer")
         self.reset_inner_each_round = cls.default_reset_inner if reset_inner is None else bool(reset_inner)
         self._inner_options = dict(inner_options or {})
         self._inner = self._make_inner()
@@ -188,10 +191,10 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                                "zeroes the gradients, computes the loss on a fresh batch and calls backward()")
         with torch.enable_grad():
             self._closure()
-        return self._gather_gradient().clone()
+        return self._gather_gradient(torch.empty_like(self.flat))  # keep the step's own gradient intact
 
     # -- torch.optim.Optimizer API ----------------------------------------------------------------
-    def _gather_gradient(self) -> torch.Tensor:
+    def _gather_gradient(self, out: Optional[torch.Tensor] = None) -> torch.Tensor:
         for i, (p, ptr) in enumerate(zip(self._params, self._pointers)):
             if p.data_ptr() != ptr:
                 raise RuntimeError(f"rank {self.rank}: parameter {i} (shape {tuple(p.shape)}) no longer lives in "
@@ -202,9 +205,10 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             raise RuntimeError(f"rank {self.rank}, round {self.round}: step() found no gradients; "
                                "call loss.backward() before opt.step()")
         self.gradient_evaluations += 1
+        out = self._flat_grad if out is None else out
         torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
-                   for g, p in zip(grads, self._params)], out=self._flat_grad)
-        return self._flat_grad
+                   for g, p in zip(grads, self._params)], out=out)
+        return out
 
     @torch.no_grad()
     def step(self, closure: Optional[Callable] = None):
@@ -250,6 +254,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         out.update(self.counter.summary(ALGORITHM))
         last = self.round - 1
         out["bytes_sent_last_round"] = self.counter.sent_in_round[ALGORITHM].get(last, 0)
+        out["memory_rss_bytes"] = psutil.Process().memory_info().rss
         monitor = self.counter.summary(MONITOR)
         out["monitor"] = {k: monitor[k] for k in ("bytes_sent", "bytes_received", "messages_sent")}
         return out
@@ -267,7 +272,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             "numel": self.numel, "round": self.round, "local_step": self.local_step, "steps": self.steps,
             "gradient_evaluations": self.gradient_evaluations,
             "algorithm_state": self.algorithm.state_dict(),
-            "options": {name: getattr(self.algorithm, name) for name in self.algorithm.options},
+            "options": {name: getattr(self.algorithm, name) for name in self.algorithm.options},  # informative
             "inner": None if self._inner is None else self._inner.state_dict(),
             "bytes": self.counter.state_dict(),
         }
@@ -287,8 +292,6 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         super().load_state_dict(state_dict)
         for k in ("round", "local_step", "steps", "gradient_evaluations"):
             setattr(self, k, extra[k])
-        for name, value in extra.get("options", {}).items():
-            setattr(self.algorithm, name, value)
         self.algorithm.load_state_dict(extra["algorithm_state"])
         if self._inner is not None and extra["inner"] is not None:
             self._inner.load_state_dict(extra["inner"])

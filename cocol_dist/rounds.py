@@ -66,4 +66,9 @@ class RoundPlanner:
         if abs(w[i].sum() - 1.0) > 1e-9 or (w[i] < 0).any():
             raise topo.TopologyError(f"round {round}: mixing weight row {i} must be non-negative and sum to 1, "
                                      f"sums to {w[i].sum():.6g}")
+        columns = w.sum(axis=0)
+        if np.abs(columns - 1.0).max() > 1e-9:
+            j = int(np.abs(columns - 1.0).argmax())
+            raise topo.TopologyError(f"round {round}: mixing matrix must be doubly stochastic (gradient tracking "
+                                     f"relies on it); column {j} sums to {columns[j]:.6g}")
         return {j: float(w[i, j]) for j in sorted(allowed)}

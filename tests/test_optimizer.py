@@ -176,3 +176,36 @@ def test_load_state_dict_rejects_a_checkpoint_of_another_configuration():
         return _raises(lambda: b.load_state_dict(a.state_dict()))
     kind, msg = run_group(worker, 2)[0]
     assert kind == "ValueError" and "saved with algorithm='cocol', this optimizer has algorithm='dinno'" in msg
+
+
+def _fresh_first_step(rank, n):
+    # Successive closure calls return gradients 1, 2, 3, ...: the first local step must use the
+    # step's own gradient (1), while g⁰ comes from the extra closure call (2).
+    theta = torch.nn.Parameter(torch.zeros(1, dtype=torch.float64))
+    opt = cd.DecentralizedOptimizer([theta], topology=cd.topology.ring(n), tracking_gradient="fresh",
+                                    inner="sgd", lr=1.0, mu=0.0, local_steps=5)
+    calls = []
+
+    def closure():
+        calls.append(len(calls) + 1)
+        theta.grad = torch.full_like(theta, float(calls[-1]))
+        return 0.0
+    opt.step(closure)
+    return float(theta), list(calls), opt.algorithm.g_anchor.item()
+
+
+def test_fresh_mode_keeps_the_steps_own_gradient_for_the_first_local_step():
+    theta, calls, g0 = run_group(_fresh_first_step, 1)[0]
+    assert calls == [1, 2]
+    assert g0 == 2.0
+    assert theta == -1.0  # direction = g (1) + y⁰ − g⁰ (0) + μ·0
+
+
+def _no_inner(rank, n):
+    return _raises(lambda: cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(2))], algorithm="dsgt",
+                                                     topology=cd.topology.ring(n), inner="adam"))
+
+
+def test_dsgt_refuses_an_inner_optimizer():
+    kind, msg = run_group(_no_inner, 1)[0]
+    assert kind == "ValueError" and "dsgt takes no inner optimizer" in msg

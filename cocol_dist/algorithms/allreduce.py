@@ -6,8 +6,8 @@ Every step averages the gradients of all N robots exactly, then takes one inner 
 
 which is centralized training on the pooled batch. The average is an all-to-all exchange over the
 complete graph with weights 1/N (summed in rank order, so every rank stays bit-identical); its bytes are
-counted like any other traffic: (N − 1) · d · 4 per rank per step plus headers — a naive all-to-all, where
-a ring all-reduce would move about 2 d · 4 bytes. The `topology` argument is ignored.
+counted like any other traffic: (N − 1) · d · b per rank per step (b bytes per entry) plus headers — a naive all-to-all,
+where a ring all-reduce would move about 2 · d · b bytes. The `topology` argument is ignored; `weights` is refused.
 """
 from __future__ import annotations
 
