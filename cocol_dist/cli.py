@@ -4,6 +4,7 @@
     cocol-dist algorithms
     cocol-dist topology random 10 --fiedler 1.0
     cocol-dist info
+    cocol-dist report runs/cocol runs/dsgd --out report/
 """
 from __future__ import annotations
 
@@ -163,6 +164,45 @@ def info():
                         ("python", platform.python_version()),
                         ("gloo", "available" if gloo else "NOT available (cocol_dist needs it)")]:
         click.echo(f"{name:<11} {value}")
+
+
+def _parse_thresholds(ctx, param, value):
+    if value is None:
+        return None
+    try:
+        return [float(v) for v in value.split(",") if v.strip()]
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated numbers, e.g. 0.9,0.93,0.95; got {value!r}") from None
+
+
+@main.command()
+@click.argument("run_dirs", nargs=-1, required=True, metavar="RUN_DIR...")
+@click.option("--out", "-o", "out_dir", required=True, help="Directory for the plots and tables (created).")
+@click.option("--metric", "-m", "metrics", multiple=True,
+              help="Metric to plot (repeatable); the first one gets the threshold table [default: all logged].")
+@click.option("--thresholds", callback=_parse_thresholds, metavar="T1,T2,...",
+              help="Thresholds of the first metric [default: 0.9,0.93,0.95 for accuracy, else quartiles].")
+@click.option("--higher-is-better/--lower-is-better", default=None,
+              help="Direction of the first metric [default: lower for names with loss/mse/error].")
+def report(run_dirs, out_dir, metrics, thresholds, higher_is_better):
+    """Plot metrics vs rounds and vs bandwidth for RUN_DIRs and tabulate rounds/MB to reach thresholds."""
+    import warnings
+
+    from . import report as rep
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", rep.ReportWarning)
+        try:
+            written = rep.report(run_dirs, out_dir, metrics=list(metrics) or None, thresholds=thresholds,
+                                 higher_is_better=higher_is_better)
+        except rep.ReportError as e:
+            raise click.ClickException(str(e)) from None
+    for w in caught:
+        click.echo(f"Warning: {w.message}", err=True)
+    click.echo(written["thresholds"].read_text(encoding="utf-8"))
+    click.echo("Wrote:")
+    for path in written.values():
+        click.echo(f"  {path}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,1 @@
+"""Datasets for the experiments (MNIST: :mod:`cocol_dist.data.mnist`)."""

@@ -1,0 +1,1 @@
+"""The paper's tasks as `runner.Task`s (data, model, loss, metrics, paper defaults)."""

@@ -1,0 +1,129 @@
+"""MNIST collaborative classification (paper §V-A, experiment-spec §3): N robots, each with its own
+digits, learn one classifier. Offline the 10k test set is split into train/validation (see `load`)."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..data import mnist as data
+from ..runner import CENTRALIZED, Robot, Task
+
+BATCH_SIZE = 64
+EVAL_BATCH = 1000
+SHARED_OFFLINE_COPY = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "mnist")
+
+
+class MNISTConvNet(nn.Module):
+    """The paper's CNN: conv 1→3 (5×5), ReLU, max-pool 2, 432→64, ReLU, 64→10, log-softmax (28,440 params)."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv = nn.Conv2d(1, 3, kernel_size=5)
+        self.fc1 = nn.Linear(3 * 12 * 12, 64)
+        self.fc2 = nn.Linear(64, 10)
+
+    def forward(self, x):
+        x = F.max_pool2d(F.relu(self.conv(x)), 2).flatten(1)
+        return F.log_softmax(self.fc2(F.relu(self.fc1(x))), dim=1)
+
+
+class Batches:
+    """Endless minibatches of one robot's shard: a fresh seeded permutation every epoch."""
+
+    def __init__(self, images: torch.Tensor, labels: torch.Tensor, batch_size: int, seed: int):
+        self.images, self.labels, self.batch_size = images, labels, batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+        self.order, self.position, self.epoch = torch.empty(0, dtype=torch.long), 0, 0
+
+    def next(self):
+        if self.position >= len(self.order):
+            self.order, self.position = torch.randperm(len(self.labels), generator=self.generator), 0
+            self.epoch += 1
+        idx = self.order[self.position:self.position + self.batch_size]
+        self.position += self.batch_size
+        return self.images[idx], self.labels[idx]
+
+
+class MNISTTask(Task):
+    """Collaborative MNIST classification: one digit class per robot on a ring (the paper's Fig. 2).
+    Robots: torchrun --nproc_per_node 10 examples/mnist.py; centralized: python examples/mnist.py
+    --algorithm centralized."""
+    name = "mnist"
+    metrics = ("accuracy", "loss")
+    default_rounds = 2000
+    default_eval_every = 20
+
+    def add_arguments(self, g):
+        g.add_argument("--split", default="one-class", choices=sorted(data.SPLITS),
+                       help="one-class: robot i holds digit class(es) i (N | 10); two-classes: labels sorted, "
+                            "equal contiguous chunks (≤ 2 classes per robot); iid: random equal shards")
+        g.add_argument("--batch-size", type=int, default=BATCH_SIZE, help="training minibatch per robot")
+        g.add_argument("--centralized-batch", type=int, default=10 * BATCH_SIZE,
+                       help="centralized: minibatch of one step (one step per round; default = 10 robots' batches)")
+        g.add_argument("--download", action="store_true", help="download the full MNIST into the cache if missing")
+        g.add_argument("--train-subset", type=int, default=None,
+                       help="use only this many training images per robot (quick tests)")
+        g.add_argument("--val-subset", type=int, default=None, help="use only this many validation images")
+
+    def algorithm_defaults(self, algorithm):
+        # experiment-spec §3.4: batch 64, 2000 rounds, Adam with log decay 5e-3 → 5e-4 for CoCoL/DiNNO.
+        return {
+            "cocol": {"lr": 5e-3, "lr_final": 5e-4, "local_steps": 2, "mu": 0.1, "inner": "adam"},
+            "dinno": {"lr": 5e-3, "lr_final": 5e-4, "local_steps": 2, "rho": 0.5, "rho_scaling": 1.0003,
+                      "inner": "adam"},
+            "dsgt": {"lr": 5e-3},
+            "kgt": {"lr": 5e-3, "local_steps": 5, "outer_lr": 1.0},
+            "dsgd": {"lr": 5e-3, "inner": "sgd"},
+            "allreduce": {"lr": 5e-3, "lr_final": 5e-4, "inner": "adam"},
+            CENTRALIZED: {"lr": 5e-3, "lr_final": 5e-4, "inner": "adam"},
+        }[algorithm]
+
+    def robot(self, cfg, rank, n):
+        data_dir = cfg["data_dir"]
+        if data_dir is None and not cfg["download"] and os.path.isdir(SHARED_OFFLINE_COPY):
+            data_dir = os.path.normpath(SHARED_OFFLINE_COPY)  # the offline copy next to this checkout
+        try:
+            ds = data.load(data_dir, download=cfg["download"], seed=cfg["seed"])
+        except data.MNISTError as exc:
+            raise SystemExit(f"error: {exc}") from None
+        labels = ds.train_labels.numpy()
+        if cfg["algorithm"] == CENTRALIZED:
+            shard = np.arange(len(labels))
+        else:
+            try:
+                shard = data.make_split(cfg["split"], labels, n, seed=cfg["seed"])[rank]
+            except ValueError as exc:
+                raise SystemExit(f"error: {exc}") from None
+        if cfg["train_subset"]:
+            shard = np.random.default_rng(cfg["seed"] + rank).permutation(shard)[:cfg["train_subset"]]
+        images = data.normalize(ds.train_images[shard])
+        targets = ds.train_labels[shard]
+        val_images, val_labels = data.normalize(ds.val_images), ds.val_labels
+        if cfg["val_subset"]:
+            val_images, val_labels = val_images[:cfg["val_subset"]], val_labels[:cfg["val_subset"]]
+        batch = cfg["centralized_batch"] if cfg["algorithm"] == CENTRALIZED else cfg["batch_size"]
+        batches = Batches(images, targets, batch, seed=cfg["seed"] * 1000 + rank + 1)
+        model = MNISTConvNet()
+
+        def next_loss():
+            x, y = batches.next()
+            return F.nll_loss(model(x), y)
+
+        def evaluate():
+            correct, nll = 0, 0.0
+            for i in range(0, len(val_labels), EVAL_BATCH):
+                out = model(val_images[i:i + EVAL_BATCH])
+                y = val_labels[i:i + EVAL_BATCH]
+                nll += float(F.nll_loss(out, y, reduction="sum"))
+                correct += int((out.argmax(1) == y).sum())
+            return {"accuracy": correct / len(val_labels), "loss": nll / len(val_labels)}
+
+        classes = sorted(set(targets.tolist()))
+        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe={
+            "source": ds.source, "data_dir": str(ds.data_dir), "full": ds.full, "split": cfg["split"],
+            "train_images_this_robot": int(len(targets)), "classes_this_robot": classes,
+            "validation_images": int(len(val_labels)), "batch_size": batch})
