@@ -284,18 +284,21 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         log.append(row)
         progress.show(row, task.metrics[0])
 
+    def closure():
+        opt.zero_grad()
+        loss = robot.next_loss()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"rank {rank}, round {round_}: training loss is {float(loss)}")
+        loss.backward()
+        return loss
+
     round_ = 0
     while round_ < args.rounds:
         if round_ % args.eval_every == 0:
             evaluate(round_)
         # one communication round: the algorithm's local steps (one step for centralized)
         while True:
-            opt.zero_grad()
-            loss = robot.next_loss()
-            if not torch.isfinite(loss):
-                raise FloatingPointError(f"rank {rank}, round {round_}: training loss is {float(loss)}")
-            loss.backward()
-            opt.step()
+            opt.step(closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
             steps += 1
             gradients = steps if centralized else opt.gradient_evaluations
             if centralized or opt.round_completed:
