@@ -87,3 +87,9 @@ def shutdown() -> None:
     """Leave the process group (safe to call twice)."""
     if dist.is_initialized():
         dist.destroy_process_group()
+
+
+def barrier() -> None:
+    """Wait for every robot (setup only, e.g. while rank 0 downloads data); no-op for one robot."""
+    if dist.is_initialized() and dist.get_world_size() > 1:
+        dist.barrier()

@@ -10,11 +10,40 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..data import mnist as data
+from .. import runtime
 from ..runner import CENTRALIZED, Robot, Task
 
 BATCH_SIZE = 64
 EVAL_BATCH = 1000
 SHARED_OFFLINE_COPY = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "mnist")
+
+
+def resolve_dataset(cfg, rank):
+    """--data-dir: that directory only. Otherwise the cache (`$COCOL_DIST_DATA` or ~/.cache/cocol_dist/mnist):
+    rank 0 downloads missing files (checksums verified) while the others wait; if that fails (offline) the
+    10k test-set copy in ../shared/data/mnist beside the checkout is used, and the run's log says so."""
+    seed = cfg["seed"]
+    try:
+        if cfg["data_dir"]:
+            return data.load(cfg["data_dir"], seed=seed), None
+        cache, note = data.default_cache_dir(), None
+        if not cfg["no_download"]:
+            if rank == 0:
+                try:
+                    data.download(cache)
+                except data.MNISTError as exc:
+                    if cfg["download"]:
+                        raise
+                    note = f"download failed: {str(exc)[:200]}"
+            runtime.barrier()
+        try:
+            return data.load(cache, seed=seed), note
+        except data.MNISTError:
+            if cfg["download"] or not os.path.isdir(SHARED_OFFLINE_COPY):
+                raise
+            return data.load(os.path.normpath(SHARED_OFFLINE_COPY), seed=seed), note
+    except data.MNISTError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 class MNISTConvNet(nn.Module):
@@ -64,7 +93,10 @@ class MNISTTask(Task):
         g.add_argument("--batch-size", type=int, default=BATCH_SIZE, help="training minibatch per robot")
         g.add_argument("--centralized-batch", type=int, default=10 * BATCH_SIZE,
                        help="centralized: minibatch of one step (one step per round; default = 10 robots' batches)")
-        g.add_argument("--download", action="store_true", help="download the full MNIST into the cache if missing")
+        g.add_argument("--download", action="store_true",
+                       help="require the full MNIST: download it into the cache if missing, fail if that fails")
+        g.add_argument("--no-download", action="store_true",
+                       help="never try to download (default: try once, then fall back to an offline copy)")
         g.add_argument("--train-subset", type=int, default=None,
                        help="use only this many training images per robot (quick tests)")
         g.add_argument("--val-subset", type=int, default=None, help="use only this many validation images")
@@ -83,13 +115,7 @@ class MNISTTask(Task):
         }[algorithm]
 
     def robot(self, cfg, rank, n):
-        data_dir = cfg["data_dir"]
-        if data_dir is None and not cfg["download"] and os.path.isdir(SHARED_OFFLINE_COPY):
-            data_dir = os.path.normpath(SHARED_OFFLINE_COPY)  # the offline copy next to this checkout
-        try:
-            ds = data.load(data_dir, download=cfg["download"], seed=cfg["seed"])
-        except data.MNISTError as exc:
-            raise SystemExit(f"error: {exc}") from None
+        ds, note = resolve_dataset(cfg, rank)
         labels = ds.train_labels.numpy()
         if cfg["algorithm"] == CENTRALIZED:
             shard = np.arange(len(labels))
@@ -124,6 +150,6 @@ class MNISTTask(Task):
 
         classes = sorted(set(targets.tolist()))
         return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe={
-            "source": ds.source, "data_dir": str(ds.data_dir), "full": ds.full, "split": cfg["split"],
+            "source": ds.source + (f" [{note}]" if note else ""), "data_dir": str(ds.data_dir), "full": ds.full, "split": cfg["split"],
             "train_images_this_robot": int(len(targets)), "classes_this_robot": classes,
             "validation_images": int(len(val_labels)), "batch_size": batch})
