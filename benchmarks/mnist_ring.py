@@ -1,7 +1,7 @@
 """MNIST on a ring of 10 robots, one digit class each: all algorithms + centralized, same seed.
 
     python benchmarks/mnist_ring.py                      # the paper's 2000 rounds (about 20 min, 2 cores)
-    python benchmarks/mnist_ring.py --rounds 200 --out /tmp/mnist_quick
+    python benchmarks/mnist_ring.py --rounds 200 --runs /tmp/mnist_quick --out /tmp/mnist_quick/docs
 
 Runs every algorithm as its own torchrun job (10 gloo processes), the centralized reference as one
 process, and CoCoL's reference fresh-gradient mode beside the default gradient-reuse mode; then writes

@@ -145,6 +145,9 @@ def _header(channel: int, round: int, sender: int, graph_hash: int, numel: int, 
 class ProcessGroupNetwork:
     """Point-to-point exchange over a torch.distributed process group (gloo by default)."""
 
+    stacked = False    # one robot per process: vectors are flat (d,)
+    local_robots = 1
+
     def __init__(self, group=None, timeout: float | None = None):
         if not dist.is_initialized():
             raise runtime.RuntimeNotInitialized(
@@ -153,11 +156,18 @@ class ProcessGroupNetwork:
         self.rank = dist.get_rank(group)
         self.world_size = dist.get_world_size(group)
         self.timeout = float(timeout if timeout is not None else runtime.timeout())
-        # gloo moves CPU tensors; NCCL moves CUDA tensors. Messages are staged on the backend's device.
-        nccl = dist.get_backend(group) == "nccl"
-        self.device = torch.device("cuda", torch.cuda.current_device()) if nccl else torch.device("cpu")
+        backend = dist.get_backend(group)
+        if backend != "gloo":
+            # NCCL ignores tags and serialises each pair's operations, which the header-first protocol
+            # relies on; it is not supported yet. CUDA models work over gloo (messages are staged on CPU).
+            raise runtime.RuntimeNotInitialized(f"cocol_dist exchanges messages over gloo; the process group uses "
+                                                f"{backend!r}: call cd.init(backend='gloo')")
+        self.device = torch.device("cpu")  # gloo moves CPU tensors; CUDA vectors are staged here
         self._send_buffers: Dict[tuple, torch.Tensor] = {}
         self._recv_buffers: Dict[tuple, torch.Tensor] = {}
+
+    def new_counter(self) -> ByteCounter:
+        return ByteCounter()
 
     # -- buffers ---------------------------------------------------------------------------------
     def _buffer(self, pool: dict, key: tuple, numel: int, dtype: torch.dtype) -> torch.Tensor:

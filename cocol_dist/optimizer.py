@@ -14,7 +14,7 @@ import torch
 
 from . import topology as topo
 from .algorithms import ALGORITHMS, Algorithm
-from .network import ALGORITHM, MONITOR, ByteCounter, HEADER_BYTES, ProcessGroupNetwork
+from .network import ALGORITHM, MONITOR, HEADER_BYTES, ProcessGroupNetwork
 from .rounds import RoundPlanner, uniform_weights
 
 INNER_OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}
@@ -69,8 +69,9 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
 
         self.network = network if network is not None else default_network()
         self.rank, self.world_size = self.network.rank, self.network.world_size
+        self.stacked = self.network.stacked  # simulated team: every tensor carries the robots along dim 0
         self.channel = next(_channels)
-        self.counter = ByteCounter()
+        self.counter = self.network.new_counter()
         if cls.all_to_all:
             if weights is not None:
                 raise ValueError(f"{algorithm} averages over all ranks with weights 1/N; it takes no weights=")
@@ -119,23 +120,30 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if not params:
             raise ValueError("DecentralizedOptimizer got no parameters")
         dtype, device = params[0].dtype, params[0].device
+        robots = self.world_size if self.stacked else None
         for i, p in enumerate(params):
             if p.dtype != dtype or p.device != device:
                 raise ValueError(f"all parameters must share one dtype and device (parameter {i} is {p.dtype} "
                                  f"on {p.device}, parameter 0 is {dtype} on {device})")
-        self.numel = sum(p.numel() for p in params)
-        self.flat = torch.empty(self.numel, dtype=dtype, device=device)
+            if robots is not None and (p.dim() == 0 or p.shape[0] != robots):
+                raise ValueError(f"the simulated network holds {robots} robots: every parameter must be stacked "
+                                 f"along dim 0 (parameter {i} has shape {tuple(p.shape)}); use cd.StackedModel")
+        lead = () if robots is None else (robots,)
+        per_robot = [p.numel() // (robots or 1) for p in params]
+        self.numel = sum(per_robot)  # d, the entries of one robot's model
+        self.flat = torch.empty(*lead, self.numel, dtype=dtype, device=device)
         self._flat_grad = torch.zeros_like(self.flat)
-        self._segments = []  # (group, slice) — a group's parameters are contiguous in the buffer
-        offset = 0
+        self._segments = []  # (group, slice of the last dim) — a group's parameters are contiguous
+        offset, k = 0, 0
         with torch.no_grad():
             for group in self.param_groups:
                 start = offset
                 for p in group["params"]:
-                    view = self.flat[offset:offset + p.numel()].view_as(p)
+                    view = self.flat[..., offset:offset + per_robot[k]].view(p.shape)
                     view.copy_(p)
                     p.data = view  # the parameter now lives in the flat buffer
-                    offset += p.numel()
+                    offset += per_robot[k]
+                    k += 1
                 self._segments.append((group, slice(start, offset)))
         self._params = params
         self._pointers = [p.data_ptr() for p in params]
@@ -144,7 +152,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if self.inner_name is None:
             return None
         # One flat segment per param group, so per-group learning rates keep working.
-        self._inner_tensors = [self.flat[s] for _, s in self._segments]
+        self._inner_tensors = [self.flat[..., s] for _, s in self._segments]
         groups = [{"params": [t], "lr": g["lr"]} for t, (g, _) in zip(self._inner_tensors, self._segments)]
         try:
             return INNER_OPTIMIZERS[self.inner_name](groups, **self._inner_options)
@@ -160,12 +168,12 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             return values[0]
         out = torch.empty_like(self.flat)
         for (g, s) in self._segments:
-            out[s] = g[name]
+            out[..., s] = g[name]
         return out
 
     def inner_step(self, direction: torch.Tensor) -> None:
         for t, (g, s), inner_group in zip(self._inner_tensors, self._segments, self._inner.param_groups):
-            t.grad = direction[s]
+            t.grad = direction[..., s]
             inner_group["lr"] = g["lr"]  # follow lr schedulers acting on our param_groups
         self._inner.step()
         for t in self._inner_tensors:
@@ -176,10 +184,13 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             self._inner.state.clear()
 
     def plan(self):
+        if self.stacked:
+            return self.planner.team_plan(self.round, dtype=self.flat.dtype)
         return self.planner.plan(self.round)
 
-    def degree(self) -> int:
-        return self.plan().degree
+    def degree(self):
+        """This robot's number of neighbours this round (a (N, 1) column for a simulated team)."""
+        return self.plan().degrees if self.stacked else self.plan().degree
 
     def exchange(self, vectors):
         return self.network.exchange(vectors, self.plan(), self.counter, ALGORITHM, self.channel)
@@ -206,8 +217,9 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                                "call loss.backward() before opt.step()")
         self.gradient_evaluations += 1
         out = self._flat_grad if out is None else out
-        torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(-1)
-                   for g, p in zip(grads, self._params)], out=out)
+        shape = (self.world_size, -1) if self.stacked else (-1,)
+        torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(shape)
+                   for g, p in zip(grads, self._params)], dim=-1, out=out)
         return out
 
     @torch.no_grad()
@@ -259,9 +271,16 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         out["monitor"] = {k: monitor[k] for k in ("bytes_sent", "bytes_received", "messages_sent")}
         return out
 
+    def local_traffic(self):
+        """Per local robot (one for gloo, N for a simulated team): algorithm bytes sent (headers
+        included), payload bytes sent, monitoring bytes sent."""
+        counters = self.counter.robots if self.stacked else [self.counter]
+        return [(c.summary(ALGORITHM)["bytes_sent"], c.summary(ALGORITHM)["payload_bytes_sent"],
+                 c.summary(MONITOR)["bytes_sent"]) for c in counters]
+
     def gather(self, vector: torch.Tensor, dst: int = 0):
         """Collect `vector` from every rank on `dst` (a list in rank order there, None elsewhere),
-        counted as monitoring traffic, not algorithm traffic."""
+        counted as monitoring traffic, not algorithm traffic. A simulated team passes (N, k) rows."""
         return self.network.gather(vector, self.counter, round=self.round, dst=dst, purpose=MONITOR,
                                    channel=1_000_000 + self.channel)
 

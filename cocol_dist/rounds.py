@@ -11,11 +11,22 @@ from typing import Callable, Optional
 
 import numpy as np
 import networkx as nx
+import torch
 
 from . import topology as topo
 from .network import RoundPlan
 
 WeightRule = Callable[[nx.Graph], np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class TeamPlan:
+    """One round for every robot at once (the simulated network): W and the adjacency as matrices."""
+    round: int
+    weights: torch.Tensor     # (N, N) mixing matrix
+    adjacency: torch.Tensor   # (N, N) 0/1
+    degrees: torch.Tensor     # (N, 1)
+    graph_hash: int
 
 
 def uniform_weights(graph: nx.Graph) -> np.ndarray:
@@ -53,12 +64,37 @@ class RoundPlanner:
                                graph_hash=topo.graph_hash(graph))
         return self._last
 
-    def _row_from_matrix(self, matrix, neighbors, round) -> dict:
+    def team_plan(self, round: int, dtype=torch.float32) -> TeamPlan:
+        """The plan of every robot for `round` (simulated network), with the rows `plan()` gives each rank."""
+        key = (round if self.schedule.time_varying else 0, dtype)
+        cached = getattr(self, "_team_cache", None)
+        if cached is None or cached[0] != key:
+            graph = self.schedule(round)
+            topo.check_graph(graph, self.world_size, round=round)
+            matrix = None if self.weights is None else self.weights(graph)
+            W = np.zeros((self.world_size, self.world_size))
+            for i in range(self.world_size):
+                if matrix is None:
+                    row = topo.metropolis_row(graph, i)
+                else:
+                    row = self._row_from_matrix(matrix, tuple(sorted(graph.neighbors(i))), round, rank=i)
+                for j, w in row.items():
+                    W[i, j] = w
+            A = nx.to_numpy_array(graph, nodelist=range(self.world_size))
+            plan = TeamPlan(round=round, weights=torch.tensor(W, dtype=dtype),
+                            adjacency=torch.tensor(A, dtype=dtype),
+                            degrees=torch.tensor(A.sum(1, keepdims=True), dtype=dtype),
+                            graph_hash=topo.graph_hash(graph))
+            self._team_cache = cached = (key, plan)
+        plan = cached[1]
+        return plan if plan.round == round else dataclasses.replace(plan, round=round)
+
+    def _row_from_matrix(self, matrix, neighbors, round, rank=None) -> dict:
         w = np.asarray(matrix, dtype=np.float64)
         if w.shape != (self.world_size, self.world_size):
             raise topo.TopologyError(f"round {round}: mixing matrix has shape {w.shape}, expected "
                                      f"({self.world_size}, {self.world_size})")
-        i = self.rank
+        i = self.rank if rank is None else rank
         allowed = set(neighbors) | {i}
         stray = [j for j in range(self.world_size) if j not in allowed and w[i, j] != 0.0]
         if stray:

@@ -32,6 +32,7 @@ import torch
 from . import runtime, topology as topo
 from .algorithms import ALGORITHMS
 from .optimizer import DecentralizedOptimizer
+from .simnet import SimNetwork
 
 CENTRALIZED = "centralized"
 TOPOLOGIES = ("ring", "complete", "random")
@@ -44,6 +45,7 @@ class Robot:
     next_loss: Callable[[], torch.Tensor]         # loss on this robot's next minibatch
     evaluate: Callable[[], Dict[str, float]]      # metrics of this robot's model on the validation set
     describe: Dict[str, object] = field(default_factory=dict)  # data facts for config.json
+    save: Optional[Callable[[int], dict]] = None  # robot i's state_dict (a simulated team holds them all)
 
 
 class Task:
@@ -64,6 +66,11 @@ class Task:
     def robot(self, cfg: dict, rank: int, n: int) -> Robot:
         raise NotImplementedError
 
+    def team(self, cfg: dict, n: int, vectorize: bool = True) -> Robot:
+        """All n robots in one process for the simulated network: a `StackedModel`, a loss that sums the
+        robots' own losses, and an evaluate() returning one metrics dict per robot."""
+        raise NotImplementedError(f"the {self.name} task has no simulated-network version")
+
 
 def build_parser(task: Task) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"{task.name}.py", description=(task.__doc__ or "").strip(),
@@ -77,6 +84,11 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     g.add_argument("--eval-every", type=int, default=task.default_eval_every,
                    help="evaluate every this many rounds")
     g.add_argument("--seed", type=int, default=0, help="seed for model init, data order and random graphs")
+    g.add_argument("--backend", default="gloo", choices=["gloo", "sim", "sim-loop"],
+                   help="gloo: one process per robot (start with torchrun); sim: all --robots in this process, "
+                        "batched with torch.func.vmap; sim-loop: the same, looping over robots")
+    g.add_argument("--robots", type=int, default=None,
+                   help="team size for --backend sim (with gloo the team is torchrun's world size)")
     g.add_argument("--data-dir", default=None, help="directory with the task's data files")
     g.add_argument("--out", default=None, help="run directory (default: runs/<task>-<algorithm>-<time>)")
     g.add_argument("--label", default=None, help="legend name of this run in reports")
@@ -110,8 +122,9 @@ def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
         value = getattr(args, flag)
         if value is None:
             continue
-        takes = key in ("lr", "lr_final", "inner") or (algorithm in ALGORITHMS and (
-            key in ALGORITHMS[algorithm].hyperparameters or key in ALGORITHMS[algorithm].options))
+        cls = ALGORITHMS.get(algorithm)
+        takes = key in ("lr", "lr_final") or (key == "inner" and (cls is None or cls.default_inner)) or (
+            cls is not None and (key in cls.hyperparameters or key in cls.options))
         if not takes:
             raise SystemExit(f"error: --{flag.replace('_', '-')} does not apply to --algorithm {algorithm}")
         cfg[key] = value
@@ -216,15 +229,25 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
     if args.rounds < 1 or args.eval_every < 1:
         raise SystemExit("error: --rounds and --eval-every must be >= 1")
     opt_cfg = optimizer_config(task, args)
-    runtime.init()
-    rank, n = runtime.rank(), runtime.world_size()
     centralized = args.algorithm == CENTRALIZED
-    if centralized and n != 1:
-        raise SystemExit(f"error: --algorithm centralized runs as one process (got {n}); start it with python, "
-                         "not torchrun")
-    cfg = {"task": task.name, **vars(args), "optimizer": opt_cfg, "world_size": n}
+    simulated = args.backend != "gloo"
+    if simulated:
+        if centralized:
+            raise SystemExit("error: --algorithm centralized runs as one process; it takes no --backend sim")
+        if not args.robots or args.robots < 1:
+            raise SystemExit("error: --backend sim needs --robots N (N >= 1)")
+        rank, n = 0, args.robots
+    else:
+        runtime.init()
+        rank, n = runtime.rank(), runtime.world_size()
+        if args.robots is not None and args.robots != n:
+            raise SystemExit(f"error: --robots {args.robots} but torchrun started {n} processes")
+        if centralized and n != 1:
+            raise SystemExit(f"error: --algorithm centralized runs as one process (got {n}); start it with "
+                             "python, not torchrun")
+    cfg = {"task": task.name, **vars(args), "optimizer": opt_cfg, "world_size": n, "robots": n}
     seed_everything(args.seed)  # same seed on every rank: identical θ⁰ everywhere, as in the paper
-    robot = task.robot(cfg, rank, n)
+    robot = task.team(cfg, n, vectorize=args.backend == "sim") if simulated else task.robot(cfg, rank, n)
     model = robot.model
 
     lr_final = opt_cfg.pop("lr_final", None)
@@ -235,20 +258,23 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         graph = None
     else:
         graph = make_topology(args.topology, n, args.seed)
-        opt = DecentralizedOptimizer(model.parameters(), algorithm=args.algorithm, topology=graph, **opt_cfg)
+        network = SimNetwork(n) if simulated else None
+        opt = DecentralizedOptimizer(model.parameters(), algorithm=args.algorithm, topology=graph,
+                                     network=network, **opt_cfg)
     schedule = torch.optim.lr_scheduler.LambdaLR(opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))
     cfg["optimizer"]["lr_final"] = lr_final
     cfg["graph"] = describe_graph(graph) if graph is not None else None
     cfg["data"] = robot.describe
-    cfg["parameters"] = sum(p.numel() for p in model.parameters())
+    cfg["parameters"] = sum(p.numel() for p in model.parameters()) // (n if simulated else 1)
     cfg["versions"] = {"torch": torch.__version__, "python": platform.python_version()}
     cfg["label"] = args.label or (args.algorithm if centralized or args.topology == task.default_topology
                                   else f"{args.algorithm} ({args.topology})")
 
-    out_dir = None
+    # every rank must name the same run directory: rank 0's clock decides
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(runtime.broadcast_int(int(time.time()))))
+    out_dir = args.out or os.path.join("runs", f"{task.name}-{args.algorithm}-{stamp}")
     log = progress = None
     if rank == 0:
-        out_dir = args.out or os.path.join("runs", f"{task.name}-{args.algorithm}-{time.strftime('%Y%m%d-%H%M%S')}")
         log = RunLog(out_dir, cfg)
         progress = Progress(args.rounds, enabled=not args.no_progress)
         print(f"[{task.name}] {args.algorithm}, {n} robot(s), {cfg['parameters']} parameters; data: "
@@ -262,15 +288,14 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         with torch.no_grad():
             metrics = robot.evaluate()
         model.train()
+        local_rows = metrics if isinstance(metrics, list) else [metrics]
         if centralized:
-            rows, vectors, traffic = [metrics], None, [(0, 0, 0)]
+            rows, vectors, traffic = local_rows, None, [(0, 0, 0)]
         else:
             names = list(task.metrics)
-            local = torch.tensor([metrics[m] for m in names], dtype=torch.float64)
-            s = opt.stats()
-            counts = torch.tensor([s["bytes_sent"], s["payload_bytes_sent"], s["monitor"]["bytes_sent"]],
-                                  dtype=torch.float64)
-            gathered = opt.gather(torch.cat([local, counts]))
+            local = torch.tensor([[row[m] for m in names] + list(t) for row, t in
+                                  zip(local_rows, opt.local_traffic())], dtype=torch.float64)
+            gathered = opt.gather(local if simulated else local[0])
             vectors = opt.gather(opt.flat.detach())
             if gathered is None:
                 return
@@ -309,14 +334,20 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
             progress.update(1)
     evaluate(round_)
 
-    torch.save(model.state_dict(), os.path.join(out_dir or args.out or ".", "models", f"robot{rank}.pt")) \
-        if (out_dir or args.out) else None
+    models_dir = os.path.join(out_dir, "models")
+    os.makedirs(models_dir, exist_ok=True)
+    if simulated:
+        for i in range(n):
+            torch.save(robot.save(i), os.path.join(models_dir, f"robot{i}.pt"))
+    else:
+        torch.save(model.state_dict(), os.path.join(models_dir, f"robot{rank}.pt"))
     if rank == 0:
         progress.close()
         log.close()
         summary = {k: v for k, v in (opt.stats().items() if not centralized else [])
                    if k in ("round", "bytes_sent", "gradient_evaluations")}
-        print(f"[{task.name}] done in {time.perf_counter() - start:.1f} s; rank 0: {summary}; log: "
+        print(f"[{task.name}] done in {time.perf_counter() - start:.1f} s; this process: {summary}; log: "
               f"{os.path.join(out_dir, 'log.jsonl')}", flush=True)
-    runtime.shutdown()
+    if not simulated:
+        runtime.shutdown()
     return out_dir

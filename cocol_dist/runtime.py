@@ -30,7 +30,7 @@ def init(backend: str = "gloo", timeout: float = DEFAULT_TIMEOUT_S, threads: int
          init_method: str | None = None, rank: int | None = None, world_size: int | None = None) -> None:
     """Join (or create) the robots' process group.
 
-    backend: "gloo" (default; CPU tensors, TCP) or "nccl".
+    backend: "gloo" (the exchange path needs it; CUDA models work, their messages are staged on CPU).
     timeout: seconds a robot waits for a neighbour's message before failing with an error that names it.
     threads: torch intra-op threads per robot process (1 by default: N robots share a small machine).
     init_method/rank/world_size: explicit rendezvous (tests); otherwise torchrun's environment is used.
@@ -93,3 +93,12 @@ def barrier() -> None:
     """Wait for every robot (setup only, e.g. while rank 0 downloads data); no-op for one robot."""
     if dist.is_initialized() and dist.get_world_size() > 1:
         dist.barrier()
+
+
+def broadcast_int(value: int, src: int = 0) -> int:
+    """Rank `src`'s integer on every rank (setup only; a team of one returns `value`)."""
+    if not dist.is_initialized() or dist.get_world_size() == 1:
+        return value
+    t = torch.tensor([value], dtype=torch.int64)
+    dist.broadcast(t, src)
+    return int(t.item())

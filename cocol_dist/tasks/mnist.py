@@ -12,6 +12,7 @@ from torch import nn
 from ..data import mnist as data
 from .. import runtime
 from ..runner import CENTRALIZED, Robot, Task
+from ..team import StackedModel
 
 BATCH_SIZE = 64
 EVAL_BATCH = 1000
@@ -61,19 +62,29 @@ class MNISTConvNet(nn.Module):
 
 
 class Batches:
-    """Endless minibatches of one robot's shard: a fresh seeded permutation every epoch."""
+    """Endless full minibatches of one robot's shard: a fresh seeded permutation every epoch, a batch
+    that crosses an epoch boundary continues into the next one (so every batch has the same size and
+    a simulated team can stack them)."""
 
     def __init__(self, images: torch.Tensor, labels: torch.Tensor, batch_size: int, seed: int):
         self.images, self.labels, self.batch_size = images, labels, batch_size
         self.generator = torch.Generator().manual_seed(seed)
         self.order, self.position, self.epoch = torch.empty(0, dtype=torch.long), 0, 0
 
+    def _indices(self, k: int) -> torch.Tensor:
+        parts = []
+        while k > 0:
+            if self.position >= len(self.order):
+                self.order, self.position = torch.randperm(len(self.labels), generator=self.generator), 0
+                self.epoch += 1
+            take = self.order[self.position:self.position + k]
+            self.position += len(take)
+            k -= len(take)
+            parts.append(take)
+        return torch.cat(parts)
+
     def next(self):
-        if self.position >= len(self.order):
-            self.order, self.position = torch.randperm(len(self.labels), generator=self.generator), 0
-            self.epoch += 1
-        idx = self.order[self.position:self.position + self.batch_size]
-        self.position += self.batch_size
+        idx = self._indices(self.batch_size)
         return self.images[idx], self.labels[idx]
 
 
@@ -114,25 +125,37 @@ class MNISTTask(Task):
             CENTRALIZED: {"lr": 5e-3, "lr_final": 5e-4, "inner": "adam"},
         }[algorithm]
 
-    def robot(self, cfg, rank, n):
+    def _data(self, cfg, rank, n):
+        """Validation tensors and a per-robot (shard images, labels) builder."""
         ds, note = resolve_dataset(cfg, rank)
         labels = ds.train_labels.numpy()
         if cfg["algorithm"] == CENTRALIZED:
-            shard = np.arange(len(labels))
+            shards = [np.arange(len(labels))]
         else:
             try:
-                shard = data.make_split(cfg["split"], labels, n, seed=cfg["seed"])[rank]
+                shards = data.make_split(cfg["split"], labels, n, seed=cfg["seed"])
             except ValueError as exc:
                 raise SystemExit(f"error: {exc}") from None
-        if cfg["train_subset"]:
-            shard = np.random.default_rng(cfg["seed"] + rank).permutation(shard)[:cfg["train_subset"]]
-        images = data.normalize(ds.train_images[shard])
-        targets = ds.train_labels[shard]
         val_images, val_labels = data.normalize(ds.val_images), ds.val_labels
         if cfg["val_subset"]:
             val_images, val_labels = val_images[:cfg["val_subset"]], val_labels[:cfg["val_subset"]]
         batch = cfg["centralized_batch"] if cfg["algorithm"] == CENTRALIZED else cfg["batch_size"]
-        batches = Batches(images, targets, batch, seed=cfg["seed"] * 1000 + rank + 1)
+
+        def shard(i):
+            idx = shards[i]
+            if cfg["train_subset"]:
+                idx = np.random.default_rng(cfg["seed"] + i).permutation(idx)[:cfg["train_subset"]]
+            images, targets = data.normalize(ds.train_images[idx]), ds.train_labels[idx]
+            return Batches(images, targets, batch, seed=cfg["seed"] * 1000 + i + 1), sorted(set(targets.tolist()))
+
+        describe = {"source": ds.source + (f" [{note}]" if note else ""), "data_dir": str(ds.data_dir),
+                    "full": ds.full, "split": cfg["split"], "validation_images": int(len(val_labels)),
+                    "batch_size": batch}
+        return val_images, val_labels, shard, describe
+
+    def robot(self, cfg, rank, n):
+        val_images, val_labels, shard, describe = self._data(cfg, rank, n)
+        batches, classes = shard(rank)
         model = MNISTConvNet()
 
         def next_loss():
@@ -148,8 +171,34 @@ class MNISTTask(Task):
                 correct += int((out.argmax(1) == y).sum())
             return {"accuracy": correct / len(val_labels), "loss": nll / len(val_labels)}
 
-        classes = sorted(set(targets.tolist()))
-        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe={
-            "source": ds.source + (f" [{note}]" if note else ""), "data_dir": str(ds.data_dir), "full": ds.full, "split": cfg["split"],
-            "train_images_this_robot": int(len(targets)), "classes_this_robot": classes,
-            "validation_images": int(len(val_labels)), "batch_size": batch})
+        describe.update(train_images_this_robot=int(len(batches.labels)), classes_this_robot=classes)
+        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=describe)
+
+    def team(self, cfg, n, vectorize=True):
+        """All n robots in one process (simulated network): stacked model, stacked batches."""
+        val_images, val_labels, shard, describe = self._data(cfg, 0, n)
+        robots = [shard(i) for i in range(n)]
+        model = StackedModel(MNISTConvNet(), n, vectorize=vectorize)
+
+        def next_loss():
+            xs, ys = zip(*(b.next() for b, _ in robots))
+            out = model(torch.stack(xs))                      # (robots, batch, 10)
+            y = torch.stack(ys)
+            per_robot = F.nll_loss(out.flatten(0, 1), y.flatten(), reduction="none").view(y.shape).mean(1)
+            return per_robot.sum()  # robot i's parameters only see robot i's loss
+
+        def evaluate():
+            correct, nll = torch.zeros(n), torch.zeros(n, dtype=torch.float64)
+            chunk = max(1, EVAL_BATCH * 10 // n)  # bound the stacked activations' memory
+            for i in range(0, len(val_labels), chunk):
+                out = model(val_images[i:i + chunk], shared_input=True)  # (robots, chunk, 10)
+                y = val_labels[i:i + chunk].expand(n, -1)
+                nll += F.nll_loss(out.flatten(0, 1), y.flatten(), reduction="none").view(y.shape).sum(1).double()
+                correct += (out.argmax(2) == y).sum(1)
+            return [{"accuracy": float(c) / len(val_labels), "loss": float(l) / len(val_labels)}
+                    for c, l in zip(correct, nll)]
+
+        describe.update(train_images_per_robot=[int(len(b.labels)) for b, _ in robots],
+                        classes_per_robot=[c for _, c in robots])
+        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=describe,
+                     save=lambda i: model.robot_state_dict(i))

@@ -1,0 +1,103 @@
+"""The simulated network runs the same algorithm code with the same byte accounting as gloo: both
+backends must walk the same trajectories (deterministic gradients, float64) and count the same bytes."""
+import json
+
+import pytest
+import torch
+
+import cocol_dist as cd
+from cocol_dist.quadratic import LeastSquares
+from cocol_dist.runner import run
+from cocol_dist.tasks.mnist import MNISTConvNet, MNISTTask
+from harness import run_group
+from workers import least_squares_run, make_topology
+
+N, ROUNDS = 5, 8
+CASES = {
+    "cocol": {"local_steps": 2, "mu": 0.3},                 # Adam inner, reset every round
+    "dinno": {"inner": "sgd", "local_steps": 2},
+    "dsgt": {},
+    "kgt": {"local_steps": 3},
+    "dsgd": {"local_steps": 2},
+    "allreduce": {},
+}
+
+
+def simulate(alg, opts, kind):
+    problem = LeastSquares.random(N)
+    theta = torch.nn.Parameter(torch.zeros(N, problem.dim, dtype=torch.float64))
+    opt = cd.DecentralizedOptimizer([theta], algorithm=alg, topology=make_topology(kind, N), lr=0.1,
+                                    network=cd.SimNetwork(N), **opts)
+    snapshots = []
+    while opt.round < ROUNDS:
+        opt.zero_grad()
+        sum(problem.loss(i, theta[i]) for i in range(N)).backward()
+        opt.step()
+        if opt.round_completed:
+            snapshots.append(theta.detach().clone())
+    return torch.stack(snapshots), opt
+
+
+def _gloo(rank, n, kind):
+    return {alg: least_squares_run(rank, n, {"algorithm": alg, "lr": 0.1, "rounds": ROUNDS, "options": opts,
+                                             "topology": kind}) for alg, opts in CASES.items()}
+
+
+@pytest.mark.parametrize("kind", ["ring", "random"])
+def test_sim_and_gloo_backends_give_the_same_trajectories_and_bytes(kind):
+    gloo = run_group(_gloo, N, kind, timeout=120)
+    for alg, opts in CASES.items():
+        sim, opt = simulate(alg, opts, kind)
+        real = torch.stack([torch.stack(r[alg]["snapshots"]) for r in gloo], dim=1)  # (round, robot, d)
+        assert torch.allclose(sim, real, atol=1e-11, rtol=1e-9), (alg, (sim - real).abs().max())
+        per_robot = [c.summary()["bytes_sent"] for c in opt.counter.robots]
+        assert per_robot == [r[alg]["stats"]["bytes_sent"] for r in gloo], alg
+        assert opt.stats()["bytes_sent"] == sum(per_robot)
+
+
+def test_stacked_model_vectorized_equals_loop_and_single_models():
+    torch.manual_seed(0)
+    template = MNISTConvNet()
+    fast, slow = cd.StackedModel(template, 3), cd.StackedModel(template, 3, vectorize=False)
+    x = torch.randn(3, 5, 1, 28, 28)
+    assert torch.allclose(fast(x), slow(x), atol=1e-5)
+    assert torch.allclose(fast(x)[1], template(x[1]), atol=1e-5)
+    assert fast.robot_state_dict(2).keys() == template.state_dict().keys()
+    assert sum(p.numel() for p in fast.parameters()) == 3 * 28440
+
+
+def test_sim_requires_stacked_parameters():
+    with pytest.raises(ValueError, match="stacked along dim 0"):
+        cd.DecentralizedOptimizer(MNISTConvNet().parameters(), topology=cd.topology.ring(4),
+                                  network=cd.SimNetwork(4))
+
+
+def _mnist(rank, n, argv):
+    return run(MNISTTask(), argv)
+
+
+@pytest.fixture()
+def mnist_dir(tmp_path):
+    import numpy as np
+    from cocol_dist.data import mnist as data
+    rng = np.random.default_rng(1)
+    labels = np.repeat(np.arange(10), 60).astype(np.uint8)
+    images = rng.integers(0, 255, size=(len(labels), 28, 28)).astype(np.uint8)
+    data.write_idx(tmp_path / "t10k-images-idx3-ubyte", images, compress=False)
+    data.write_idx(tmp_path / "t10k-labels-idx1-ubyte", labels, compress=False)
+    return str(tmp_path)
+
+
+def test_mnist_sim_backend_logs_like_the_gloo_backend(mnist_dir, tmp_path):
+    common = ["--rounds", "4", "--eval-every", "2", "--data-dir", mnist_dir, "--no-progress", "--split",
+              "two-classes", "--algorithm", "kgt", "--local-steps", "2"]
+    run_group(_mnist, 4, common + ["--out", str(tmp_path / "gloo")], timeout=120)
+    run(MNISTTask(), common + ["--out", str(tmp_path / "sim"), "--backend", "sim", "--robots", "4"])
+    rows = {b: [json.loads(line) for line in open(tmp_path / b / "log.jsonl")] for b in ("gloo", "sim")}
+    assert [r["round"] for r in rows["sim"]] == [r["round"] for r in rows["gloo"]] == [0, 2, 4]
+    for g, s in zip(rows["gloo"], rows["sim"]):
+        assert s["bytes"] == g["bytes"] and s["monitor_bytes"] == g["monitor_bytes"]
+        assert s["gradient_evaluations"] == g["gradient_evaluations"]
+        assert s["loss_mean"] == pytest.approx(g["loss_mean"], rel=1e-4)
+        assert s["consensus_error"] == pytest.approx(g["consensus_error"], rel=1e-3, abs=1e-6)
+    assert len(list((tmp_path / "sim" / "models").iterdir())) == 4
