@@ -55,6 +55,8 @@ class Task:
     default_rounds = 100
     default_eval_every = 20
     default_topology = "ring"
+    higher_is_better = True                  # direction of the primary metric (for --stop-at)
+    sim_batching = "loop"                    # measured faster than vmap for small CNNs on CPU
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         pass
@@ -84,14 +86,18 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     g.add_argument("--eval-every", type=int, default=task.default_eval_every,
                    help="evaluate every this many rounds")
     g.add_argument("--seed", type=int, default=0, help="seed for model init, data order and random graphs")
-    g.add_argument("--backend", default="gloo", choices=["gloo", "sim", "sim-loop"],
-                   help="gloo: one process per robot (start with torchrun); sim: all --robots in this process, "
-                        "batched with torch.func.vmap; sim-loop: the same, looping over robots")
+    g.add_argument("--backend", default="gloo", choices=["gloo", "sim"],
+                   help="gloo: one process per robot (start with torchrun); sim: all --robots in this process")
+    g.add_argument("--sim-batching", default=task.sim_batching, choices=["loop", "vmap"],
+                   help="sim: evaluate the robots' models one after another, or batched with torch.func.vmap")
     g.add_argument("--robots", type=int, default=None,
                    help="team size for --backend sim (with gloo the team is torchrun's world size)")
     g.add_argument("--data-dir", default=None, help="directory with the task's data files")
     g.add_argument("--out", default=None, help="run directory (default: runs/<task>-<algorithm>-<time>)")
     g.add_argument("--label", default=None, help="legend name of this run in reports")
+    g.add_argument("--stop-at", type=float, default=None,
+                   help=f"stop after the evaluation where the mean {task.metrics[0] if task.metrics else 'metric'} "
+                        "first reaches this value (bandwidth-to-target studies)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (rank 0 prints one line per evaluation)")
     h = p.add_argument_group("optimizer (defaults: the paper codebase's values for this task and algorithm)")
     h.add_argument("--lr", type=float, help="initial local step size")
@@ -247,7 +253,7 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
                              "python, not torchrun")
     cfg = {"task": task.name, **vars(args), "optimizer": opt_cfg, "world_size": n, "robots": n}
     seed_everything(args.seed)  # same seed on every rank: identical θ⁰ everywhere, as in the paper
-    robot = task.team(cfg, n, vectorize=args.backend == "sim") if simulated else task.robot(cfg, rank, n)
+    robot = task.team(cfg, n, vectorize=args.sim_batching == "vmap") if simulated else task.robot(cfg, rank, n)
     model = robot.model
 
     lr_final = opt_cfg.pop("lr_final", None)
@@ -283,7 +289,8 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
     start = time.perf_counter()
     steps = gradients = 0
 
-    def evaluate(round_: int) -> None:
+    def evaluate(round_: int) -> bool:
+        """Log one row (rank 0); True when --stop-at is reached (the same answer on every rank)."""
         model.eval()
         with torch.no_grad():
             metrics = robot.evaluate()
@@ -298,7 +305,7 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
             gathered = opt.gather(local if simulated else local[0])
             vectors = opt.gather(opt.flat.detach())
             if gathered is None:
-                return
+                return bool(runtime.broadcast_int(0))
             rows = [dict(zip(names, g[:len(names)].tolist())) for g in gathered]
             traffic = [tuple(int(x) for x in g[len(names):].tolist()) for g in gathered]
         row = {"round": round_, "steps": steps, "gradient_evaluations": gradients,
@@ -308,6 +315,11 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         row.update(summarize(rows))
         log.append(row)
         progress.show(row, task.metrics[0])
+        reached = False
+        if args.stop_at is not None:
+            mean = row[f"{task.metrics[0]}_mean"]
+            reached = mean >= args.stop_at if task.higher_is_better else mean <= args.stop_at
+        return bool(runtime.broadcast_int(int(reached))) if not (centralized or simulated) else reached
 
     def closure():
         opt.zero_grad()
@@ -317,10 +329,11 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         loss.backward()
         return loss
 
-    round_ = 0
+    round_, stopped = 0, False
     while round_ < args.rounds:
-        if round_ % args.eval_every == 0:
-            evaluate(round_)
+        if round_ % args.eval_every == 0 and evaluate(round_):
+            stopped = True
+            break
         # one communication round: the algorithm's local steps (one step for centralized)
         while True:
             opt.step(closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
@@ -332,7 +345,8 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         schedule.step()
         if progress is not None:
             progress.update(1)
-    evaluate(round_)
+    if not stopped:
+        evaluate(round_)
 
     models_dir = os.path.join(out_dir, "models")
     os.makedirs(models_dir, exist_ok=True)

@@ -182,10 +182,9 @@ class MNISTTask(Task):
 
         def next_loss():
             xs, ys = zip(*(b.next() for b, _ in robots))
-            out = model(torch.stack(xs))                      # (robots, batch, 10)
-            y = torch.stack(ys)
-            per_robot = F.nll_loss(out.flatten(0, 1), y.flatten(), reduction="none").view(y.shape).mean(1)
-            return per_robot.sum()  # robot i's parameters only see robot i's loss
+            out = model(torch.stack(xs))  # (robots, batch, 10)
+            # robot i's parameters only see robot i's loss (computed exactly as its gloo process would)
+            return sum(F.nll_loss(out[i], y) for i, y in enumerate(ys))
 
         def evaluate():
             correct, nll = torch.zeros(n), torch.zeros(n, dtype=torch.float64)
