@@ -35,7 +35,7 @@ def resolve_dataset(cfg, rank):
                 except data.MNISTError as exc:
                     if cfg["download"]:
                         raise
-                    note = f"download failed: {str(exc)[:200]}"
+                    note = f"download failed: {str(exc).split(': http')[0]}"
             runtime.barrier()
         try:
             return data.load(cache, seed=seed), note

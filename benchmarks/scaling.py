@@ -1,0 +1,155 @@
+"""Scaling to 100 robots (paper Table I): bandwidth to a target accuracy for N = 10, 20, 50, 100.
+
+    python benchmarks/scaling.py                                    # N = 10 20 50 100, target 0.93
+    python benchmarks/scaling.py --robots 10 20 --gloo-up-to 20     # also through real gloo processes
+
+Setup as in the paper: one random geometric graph per N with algebraic connectivity 1 ± 0.01 (computed
+exactly), shared by all algorithms; "at most two classes per robot" split (labels sorted, equal
+contiguous chunks); paper-codebase hyperparameters; each run stops at the first evaluation (every 20
+rounds) whose mean validation accuracy reaches the target, or after --max-rounds. Runs use the
+simulated network (same algorithms and byte accounting as gloo); `--gloo-up-to N` repeats the smaller
+teams as real gloo process groups. Writes docs/results/scaling.md; re-running skips finished runs.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+
+import psutil
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+from cocol_dist import report  # noqa: E402
+
+ALGORITHMS = ["cocol", "dinno", "kgt", "dsgt"]
+# Table I of the paper: GB to 95 % accuracy (full 60k MNIST, 16-bit quantized messages)
+PAPER_GB = {"cocol": {10: 1.05, 20: 2.36, 50: 9.55, 100: 18.87},
+            "dinno": {10: 1.16, 20: 3.50, 50: 13.72, 100: 40.27},
+            "kgt": {10: 4.08, 100: 124.80},
+            "dsgt": {10: 7.55, 100: 234.36}}
+
+
+def command(alg, n, backend, args, out):
+    base = ["examples/mnist.py", "--algorithm", alg, "--topology", "random", "--split", "two-classes",
+            "--rounds", str(args.max_rounds), "--eval-every", "20", "--seed", str(args.seed),
+            "--stop-at", str(args.target), "--no-progress", "--out", out]
+    if args.data_dir:
+        base += ["--data-dir", args.data_dir]
+    if backend == "sim":
+        return [sys.executable] + base + ["--backend", "sim", "--robots", str(n)]
+    return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n)] + base
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--robots", type=int, nargs="+", default=[10, 20, 50, 100])
+    ap.add_argument("--algorithms", nargs="+", default=ALGORITHMS)
+    ap.add_argument("--target", type=float, default=0.93,
+                    help="mean validation accuracy to reach (offline 10k data: 0.93; full MNIST: 0.95)")
+    ap.add_argument("--max-rounds", type=int, default=2000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--gloo-up-to", type=int, default=0, help="also run teams up to this size as gloo processes")
+    ap.add_argument("--data-dir", default=None)
+    ap.add_argument("--runs", default=os.path.join(ROOT, "runs", "scaling"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"))
+    args = ap.parse_args()
+
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    jobs = [(alg, n, "sim") for n in args.robots for alg in args.algorithms]
+    jobs += [(alg, n, "gloo") for n in args.robots if n <= args.gloo_up_to for alg in args.algorithms]
+    for alg, n, backend in jobs:
+        out = os.path.join(args.runs, f"{backend}-n{n}-{alg}")
+        if os.path.exists(os.path.join(out, "done")):
+            continue
+        if os.path.exists(out):
+            subprocess.run(["rm", "-rf", out], check=True)
+        cmd = command(alg, n, backend, args, out)
+        print(f"== {shlex.join(cmd)}", flush=True)
+        t0 = time.perf_counter()
+        subprocess.run(cmd, cwd=ROOT, env=env, check=True)
+        with open(os.path.join(out, "done"), "w") as f:
+            f.write(f"{time.perf_counter() - t0:.1f}\n")
+        write_markdown(args)  # keep the page current as runs finish
+    write_markdown(args)
+
+
+def result(path, target):
+    run = report.load_run(path)
+    hit = next((r for r in run.rows if r["accuracy_mean"] >= target), None)
+    return run, hit
+
+
+def write_markdown(args):
+    lines, graphs, wall = [], {}, {}
+    for backend in ("sim", "gloo"):
+        for n in args.robots:
+            for alg in args.algorithms:
+                path = os.path.join(args.runs, f"{backend}-n{n}-{alg}")
+                if not os.path.exists(os.path.join(path, "done")):
+                    continue
+                run, hit = result(path, args.target)
+                graphs[n] = run.config["graph"]
+                wall[(backend, n, alg)] = float(open(os.path.join(path, "done")).read())
+                last = run.rows[-1]
+                paper = PAPER_GB.get(alg, {}).get(n)
+                lines.append(
+                    f"| {n} | {alg} | {backend} | "
+                    f"{'%.2f' % (hit['bytes'] / 1e9) if hit else 'never'} | {hit['round'] if hit else 'never'} | "
+                    f"{last['accuracy_mean']:.4f} (round {last['round']}) | "
+                    f"{'%.2f' % paper if paper is not None else '–'} | {wall[(backend, n, alg)]:.0f} |")
+    graph_lines = "\n".join(
+        f"| {n} | {g['algebraic_connectivity']:.4f} | {len(g['edges'])} | {2 * len(g['edges']) / n:.1f} |"
+        for n, g in sorted(graphs.items()))
+    cfg = None
+    for n in args.robots:
+        for alg in args.algorithms:
+            p = os.path.join(args.runs, f"sim-n{n}-{alg}", "config.json")
+            if os.path.exists(p):
+                cfg = json.load(open(p))
+                break
+        if cfg:
+            break
+    source = cfg["data"]["source"] if cfg else "(no run finished yet)"
+    cmd = "python benchmarks/scaling.py " + " ".join(
+        [f"--robots {' '.join(map(str, args.robots))}", f"--target {args.target}", f"--max-rounds {args.max_rounds}"]
+        + ([f"--gloo-up-to {args.gloo_up_to}"] if args.gloo_up_to else []))
+    text = f"""# Scaling: bandwidth to {args.target:.0%} mean accuracy for N robots (paper Table I)
+
+Produced by `{cmd}` on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}.
+Data: {source}. Split "two-classes" (labels sorted, N equal contiguous chunks: at most two classes per
+robot, three for a few robots at N = 10 on this data). Hyperparameters: the paper codebase's (MNIST,
+experiment-spec §3.4/§3.6), float32 messages without quantization, 64-byte header per message.
+
+**Threshold.** The paper reports 95 % on the full 60k/10k MNIST. With only the offline 10k test set (8,333
+training images, 1,667 for validation) we use {args.target:.0%} for every algorithm: a level the
+tracking methods reach within the round budget on this smaller training set (at N = 10 on a ring CoCoL
+ends near 97 %, see mnist.md) while the differences between methods remain visible. Our figures are
+therefore not comparable to the paper's in absolute value — the paper also used 16-bit messages (half
+our bytes per entry) — only the ordering and the growth with N are.
+
+**Bandwidth** = algorithm traffic summed over all robots (headers included) up to the first evaluation
+(every 20 rounds) at which the mean validation accuracy over robots reached the threshold.
+
+| N | algorithm | backend | GB to target | rounds | final mean accuracy | paper GB (95 %) | wall s |
+|---|---|---|---:|---:|---:|---:|---:|
+{chr(10).join(lines)}
+
+## Graphs actually used (one per N, shared by all algorithms; λ₂ computed exactly, dense eigensolver)
+
+| N | λ₂ | edges | mean degree |
+|---|---:|---:|---:|
+{graph_lines}
+"""
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "scaling.md"), "w") as f:
+        f.write(text)
+
+
+if __name__ == "__main__":
+    main()
