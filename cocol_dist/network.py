@@ -10,6 +10,7 @@ Every byte handed to `isend` is counted by a `ByteCounter`, split by purpose and
 from __future__ import annotations
 
 import datetime
+import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Dict, List, Sequence, Tuple
@@ -95,6 +96,7 @@ class ByteCounter:
     sent_to: Dict[str, Dict[int, int]] = field(default_factory=lambda: defaultdict(lambda: defaultdict(int)))
     received_from: Dict[str, Dict[int, int]] = field(default_factory=lambda: defaultdict(lambda: defaultdict(int)))
     sent_in_round: Dict[str, Dict[int, int]] = field(default_factory=lambda: defaultdict(lambda: defaultdict(int)))
+    seconds: Dict[str, float] = field(default_factory=lambda: defaultdict(float))  # wall time inside exchanges
 
     def record(self, purpose: str, round: int, sent: Dict[int, int], received: Dict[int, int]) -> None:
         for peer, nbytes in sent.items():
@@ -118,6 +120,7 @@ class ByteCounter:
             "header_bytes_per_message": HEADER_BYTES,
             "bytes_sent_to": dict(self.sent_to[purpose]),
             "bytes_received_from": dict(self.received_from[purpose]),
+            "communication_seconds": self.seconds[purpose],
         }
 
     def state_dict(self) -> dict:
@@ -213,6 +216,7 @@ class ProcessGroupNetwork:
     def exchange(self, vectors: Sequence[torch.Tensor], plan: RoundPlan, counter: ByteCounter,
                  purpose: str = ALGORITHM, channel: int = 0) -> Inbox:
         """Send the concatenation of `vectors` to every neighbour of `plan`, receive theirs."""
+        started = time.perf_counter()
         dtype = vectors[0].dtype
         if any(v.dtype != dtype for v in vectors) or dtype not in _DTYPE_CODES:
             raise TypeError(f"exchange needs vectors of one floating dtype, got {[v.dtype for v in vectors]}")
@@ -245,6 +249,7 @@ class ProcessGroupNetwork:
             self._wait(work, "sending to", j, plan.round)
         nbytes = numel * payload.element_size()
         counter.record(purpose, plan.round, {j: nbytes for j in peers}, {j: nbytes for j in peers})
+        counter.seconds[purpose] += time.perf_counter() - started
         return Inbox(plan=plan, own=list(vectors), received=received)
 
     def gather(self, vector: torch.Tensor, counter: ByteCounter, round: int = -1, dst: int = 0,

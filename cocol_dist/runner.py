@@ -311,6 +311,7 @@ def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
         row = {"round": round_, "steps": steps, "gradient_evaluations": gradients,
                "bytes": sum(t[0] for t in traffic), "payload_bytes": sum(t[1] for t in traffic),
                "monitor_bytes": sum(t[2] for t in traffic), "wall_time": time.perf_counter() - start,
+               "communication_seconds": 0.0 if centralized else opt.stats()["communication_seconds"],
                "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
         row.update(summarize(rows))
         log.append(row)

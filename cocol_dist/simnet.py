@@ -27,6 +27,7 @@ class TeamCounter:
         out = {k: sum(p[k] for p in parts) for k in ("bytes_sent", "bytes_received", "payload_bytes_sent",
                                                       "header_bytes_sent", "messages_sent")}
         out["header_bytes_per_message"] = HEADER_BYTES
+        out["communication_seconds"] = 0.0  # in-process: no wire
         out["bytes_sent_to"], out["bytes_received_from"] = {}, {}
         return out
 
