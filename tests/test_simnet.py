@@ -101,3 +101,26 @@ def test_mnist_sim_backend_logs_like_the_gloo_backend(mnist_dir, tmp_path):
         assert s["loss_mean"] == pytest.approx(g["loss_mean"], rel=1e-4)
         assert s["consensus_error"] == pytest.approx(g["consensus_error"], rel=1e-3, abs=1e-6)
     assert len(list((tmp_path / "sim" / "models").iterdir())) == 4
+
+
+def test_stop_at_ends_the_run_at_the_first_evaluation_reaching_the_target(mnist_dir, tmp_path):
+    argv = ["--rounds", "40", "--eval-every", "2", "--data-dir", mnist_dir, "--no-progress", "--split", "iid",
+            "--backend", "sim", "--robots", "3", "--stop-at", "0.0", "--out", str(tmp_path / "s")]
+    run(MNISTTask(), argv)
+    rows = [json.loads(line) for line in open(tmp_path / "s" / "log.jsonl")]
+    assert [r["round"] for r in rows] == [0]  # any accuracy ≥ 0: stops at once, every robot agrees
+    run_group(_mnist, 3, [a if a != str(tmp_path / "s") else str(tmp_path / "g") for a in argv
+                          if a not in ("--backend", "sim", "--robots", "3")], timeout=120)
+    rows = [json.loads(line) for line in open(tmp_path / "g" / "log.jsonl")]
+    assert [r["round"] for r in rows] == [0] and "communication_seconds" in rows[0]
+
+
+@pytest.mark.parametrize("argv,text", [
+    (["--backend", "sim"], "--backend sim needs --robots N"),
+    (["--backend", "sim", "--robots", "3", "--algorithm", "centralized"], "takes no --backend sim"),
+    (["--robots", "5"], "--robots 5 but torchrun started 1 processes"),
+])
+def test_backend_flags_are_checked(mnist_dir, tmp_path, argv, text):
+    errors = run_group(_mnist, 1, ["--rounds", "1", "--data-dir", mnist_dir, "--out", str(tmp_path / "x")] + argv,
+                       timeout=60, expect_failure=True)
+    assert errors[0][0] == "SystemExit" and text in errors[0][1]
