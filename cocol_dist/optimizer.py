@@ -133,7 +133,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.numel = sum(per_robot)  # d, the entries of one robot's model
         self.flat = torch.empty(*lead, self.numel, dtype=dtype, device=device)
         self._flat_grad = torch.zeros_like(self.flat)
-        self._segments = []  # (group, slice of the last dim) — a group's parameters are contiguous
+        self._slices = []  # per param group, its slice of the last dim (a group's parameters are contiguous)
         offset, k = 0, 0
         with torch.no_grad():
             for group in self.param_groups:
@@ -144,7 +144,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                     p.data = view  # the parameter now lives in the flat buffer
                     offset += per_robot[k]
                     k += 1
-                self._segments.append((group, slice(start, offset)))
+                self._slices.append(slice(start, offset))
         self._params = params
         self._pointers = [p.data_ptr() for p in params]
 
@@ -152,8 +152,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if self.inner_name is None:
             return None
         # One flat segment per param group, so per-group learning rates keep working.
-        self._inner_tensors = [self.flat[..., s] for _, s in self._segments]
-        groups = [{"params": [t], "lr": g["lr"]} for t, (g, _) in zip(self._inner_tensors, self._segments)]
+        self._inner_tensors = [self.flat[..., s] for s in self._slices]
+        groups = [{"params": [t], "lr": g["lr"]} for t, g in zip(self._inner_tensors, self.param_groups)]
         try:
             return INNER_OPTIMIZERS[self.inner_name](groups, **self._inner_options)
         except TypeError as exc:
@@ -161,18 +161,22 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                             f"{self._inner_options}: {exc}") from None
 
     # -- the context algorithms see ---------------------------------------------------------------
+    def _segments(self):
+        # read the groups afresh: load_state_dict replaces the param_group dicts (schedulers follow them)
+        return zip(self.param_groups, self._slices)
+
     def hp(self, name: str):
         """A hyperparameter's current value: a float, or a per-entry vector if param groups differ."""
-        values = [g[name] for g, _ in self._segments]
+        values = [g[name] for g in self.param_groups]
         if all(v == values[0] for v in values):
             return values[0]
         out = torch.empty_like(self.flat)
-        for (g, s) in self._segments:
+        for g, s in self._segments():
             out[..., s] = g[name]
         return out
 
     def inner_step(self, direction: torch.Tensor) -> None:
-        for t, (g, s), inner_group in zip(self._inner_tensors, self._segments, self._inner.param_groups):
+        for t, (g, s), inner_group in zip(self._inner_tensors, self._segments(), self._inner.param_groups):
             t.grad = direction[..., s]
             inner_group["lr"] = g["lr"]  # follow lr schedulers acting on our param_groups
         self._inner.step()
@@ -242,10 +246,21 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.steps += 1
         if self.local_step == alg.steps_per_round():
             alg.on_round_end(theta)
+            self._check_finite()
             self.round += 1
             self.local_step = 0
         self._closure = None
         return loss
+
+    def _check_finite(self) -> None:
+        """Stop at the first round whose parameters or algorithm state hold NaN/Inf (a diverged robot
+        would otherwise poison its neighbours through the mixing)."""
+        named = [("parameters", self.flat)] + [(n, getattr(self.algorithm, n)) for n in self.algorithm.state_names]
+        for name, t in named:
+            if t is not None and not bool(torch.isfinite(t).all()):
+                raise FloatingPointError(f"rank {self.rank}, round {self.round}: non-finite values in {name} "
+                                         f"({self.algorithm_name}); lower lr, check the data, or resume from "
+                                         "an earlier checkpoint")
 
     @property
     def round_completed(self) -> bool:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import random
@@ -46,6 +45,8 @@ class Robot:
     evaluate: Callable[[], Dict[str, float]]      # metrics of this robot's model on the validation set
     describe: Dict[str, object] = field(default_factory=dict)  # data facts for config.json
     save: Optional[Callable[[int], dict]] = None  # robot i's state_dict (a simulated team holds them all)
+    state: Optional[Callable[[], dict]] = None      # data-order state for checkpoints (batch RNGs, positions)
+    load_state: Optional[Callable[[dict], None]] = None
 
 
 class Task:
@@ -99,6 +100,17 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
                    help=f"stop after the evaluation where the mean {task.metrics[0] if task.metrics else 'metric'} "
                         "first reaches this value (bandwidth-to-target studies)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (rank 0 prints one line per evaluation)")
+    f = p.add_argument_group("faults and restarts")
+    f.add_argument("--checkpoint-every", type=int, default=0,
+                   help="every K rounds each robot saves model, optimizer, RNG and log position (0: never)")
+    f.add_argument("--resume", action="store_true",
+                   help="continue from the last checkpoint common to all robots (start fresh if none); pair with "
+                        "torchrun --max-restarts")
+    f.add_argument("--timeout", type=float, default=runtime.DEFAULT_TIMEOUT_S,
+                   help="seconds a robot waits for a neighbour before failing with an error naming it")
+    f.add_argument("--link-failure", type=float, default=0.0,
+                   help="drop each edge independently with this probability every round (seeded, the same on "
+                        "all robots; weights recomputed on the surviving graph)")
     h = p.add_argument_group("optimizer (defaults: the paper codebase's values for this task and algorithm)")
     h.add_argument("--lr", type=float, help="initial local step size")
     h.add_argument("--lr-final", type=float, help="final step size of a log-linear decay over the rounds")
@@ -165,24 +177,75 @@ def describe_graph(graph) -> dict:
 
 
 class RunLog:
-    """Rank 0's writer: config once, then one appended, flushed JSONL row per evaluation."""
+    """Rank 0's writer: config once, then one appended, flushed JSONL row per evaluation.
+    On resume the log is cut back to the checkpoint's position, so no row is duplicated or lost."""
 
-    def __init__(self, out_dir: str, config: dict):
+    def __init__(self, out_dir: str, config: dict, resume_offset: Optional[int] = None):
         self.out_dir = out_dir
         os.makedirs(os.path.join(out_dir, "models"), exist_ok=True)
-        log_path = os.path.join(out_dir, "log.jsonl")
-        if os.path.exists(log_path) and os.path.getsize(log_path) > 0:
-            raise SystemExit(f"error: {log_path} already holds a run; choose another --out")
-        with open(os.path.join(out_dir, "config.json"), "w") as f:
-            json.dump(config, f, indent=2, default=str)
-        self._file = open(log_path, "a")
+        self.path = os.path.join(out_dir, "log.jsonl")
+        config_path = os.path.join(out_dir, "config.json")
+        if resume_offset is None and os.path.exists(self.path) and os.path.getsize(self.path) > 0:
+            raise SystemExit(f"error: {self.path} already holds a run; choose another --out or pass --resume")
+        if resume_offset and os.path.exists(self.path):
+            os.truncate(self.path, resume_offset)
+        elif resume_offset is not None and os.path.exists(self.path):  # resumed before any checkpoint
+            os.truncate(self.path, 0)
+        if not resume_offset or not os.path.exists(config_path):
+            with open(config_path, "w") as f:
+                json.dump(config, f, indent=2, default=str)
+        self._file = open(self.path, "a")
 
     def append(self, row: dict) -> None:
         self._file.write(json.dumps(row) + "\n")
         self._file.flush()
 
+    def position(self) -> int:
+        return self._file.tell()
+
     def close(self) -> None:
         self._file.close()
+
+
+# Flags that may change between a run and its resumption; any other difference is refused.
+_RESUMABLE_FLAGS = {"out", "resume", "label", "no_progress", "eval_every", "stop_at", "checkpoint_every",
+                    "timeout", "data_dir", "download", "no_download"}
+
+
+class Checkpoints:
+    """checkpoints/<robot>/round<r>.pt, written atomically (write, then rename), the last two kept."""
+
+    keep = 2
+
+    def __init__(self, out_dir: str, name: str):
+        self.dir = os.path.join(out_dir, "checkpoints", name)
+
+    def rounds(self) -> List[int]:
+        if not os.path.isdir(self.dir):
+            return []
+        return sorted(int(f[5:-3]) for f in os.listdir(self.dir) if f.startswith("round") and f.endswith(".pt"))
+
+    def path(self, round_: int) -> str:
+        return os.path.join(self.dir, f"round{round_}.pt")
+
+    def save(self, round_: int, state: dict) -> None:
+        os.makedirs(self.dir, exist_ok=True)
+        tmp = self.path(round_) + ".tmp"
+        torch.save(state, tmp)
+        os.replace(tmp, self.path(round_))  # a crash mid-write leaves no half checkpoint behind
+        for old in self.rounds()[:-self.keep]:
+            os.remove(self.path(old))
+
+    def load(self, round_: int) -> dict:
+        try:
+            return torch.load(self.path(round_), weights_only=False)  # our own file, not a peer's message
+        except FileNotFoundError:
+            raise SystemExit(f"error: {self.path(round_)} is missing: the robots have no common checkpoint "
+                             f"(available here: {self.rounds()})") from None
+
+
+def resumable_config(cfg: dict) -> dict:
+    return json.loads(json.dumps({k: v for k, v in cfg.items() if k not in _RESUMABLE_FLAGS}, default=str))
 
 
 def summarize(metrics: List[Dict[str, float]]) -> dict:
@@ -229,140 +292,213 @@ class Progress:
             self.bar.close()
 
 
-def run(task: Task, argv: Optional[List[str]] = None) -> Optional[str]:
-    """Parse flags, train, log. Returns the run directory on rank 0."""
-    args = build_parser(task).parse_args(argv)
-    if args.rounds < 1 or args.eval_every < 1:
-        raise SystemExit("error: --rounds and --eval-every must be >= 1")
-    opt_cfg = optimizer_config(task, args)
-    centralized = args.algorithm == CENTRALIZED
-    simulated = args.backend != "gloo"
-    if simulated:
-        if centralized:
-            raise SystemExit("error: --algorithm centralized runs as one process; it takes no --backend sim")
-        if not args.robots or args.robots < 1:
-            raise SystemExit("error: --backend sim needs --robots N (N >= 1)")
-        rank, n = 0, args.robots
-    else:
-        runtime.init()
-        rank, n = runtime.rank(), runtime.world_size()
-        if args.robots is not None and args.robots != n:
-            raise SystemExit(f"error: --robots {args.robots} but torchrun started {n} processes")
-        if centralized and n != 1:
-            raise SystemExit(f"error: --algorithm centralized runs as one process (got {n}); start it with "
-                             "python, not torchrun")
-    cfg = {"task": task.name, **vars(args), "optimizer": opt_cfg, "world_size": n, "robots": n}
-    seed_everything(args.seed)  # same seed on every rank: identical θ⁰ everywhere, as in the paper
-    robot = task.team(cfg, n, vectorize=args.sim_batching == "vmap") if simulated else task.robot(cfg, rank, n)
-    model = robot.model
+class Session:
+    """One run of a task: setup, then rounds of training with evaluations, checkpoints and the log."""
 
-    lr_final = opt_cfg.pop("lr_final", None)
-    if centralized:
-        inner = opt_cfg.get("inner", "adam")
-        from .optimizer import INNER_OPTIMIZERS
-        opt = INNER_OPTIMIZERS[inner](model.parameters(), lr=opt_cfg["lr"])
-        graph = None
-    else:
-        graph = make_topology(args.topology, n, args.seed)
-        network = SimNetwork(n) if simulated else None
-        opt = DecentralizedOptimizer(model.parameters(), algorithm=args.algorithm, topology=graph,
-                                     network=network, **opt_cfg)
-    schedule = torch.optim.lr_scheduler.LambdaLR(opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))
-    cfg["optimizer"]["lr_final"] = lr_final
-    cfg["graph"] = describe_graph(graph) if graph is not None else None
-    cfg["data"] = robot.describe
-    cfg["parameters"] = sum(p.numel() for p in model.parameters()) // (n if simulated else 1)
-    cfg["versions"] = {"torch": torch.__version__, "python": platform.python_version()}
-    cfg["label"] = args.label or (args.algorithm if centralized or args.topology == task.default_topology
-                                  else f"{args.algorithm} ({args.topology})")
+    def __init__(self, task: Task, args: argparse.Namespace):
+        self.task, self.args = task, args
+        if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0:
+            raise SystemExit("error: --rounds and --eval-every must be >= 1, --checkpoint-every >= 0")
+        self.opt_cfg = optimizer_config(task, args)
+        self.centralized = args.algorithm == CENTRALIZED
+        self.simulated = args.backend != "gloo"
+        self._join_team()
+        self.cfg = {"task": task.name, **vars(args), "optimizer": dict(self.opt_cfg), "world_size": self.n,
+                    "robots": self.n}
+        seed_everything(args.seed)  # same seed on every rank: identical θ⁰ everywhere, as in the paper
+        self.robot = (task.team(self.cfg, self.n, vectorize=args.sim_batching == "vmap") if self.simulated
+                      else task.robot(self.cfg, self.rank, self.n))
+        self.model = self.robot.model
+        self._build_optimizer()
+        self._describe()
+        # every rank must name the same run directory: rank 0's clock decides
+        stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(runtime.broadcast_int(int(time.time()))))
+        self.out_dir = args.out or os.path.join("runs", f"{task.name}-{args.algorithm}-{stamp}")
+        self.checkpoints = Checkpoints(self.out_dir, "team" if self.simulated else f"robot{self.rank}")
+        self.round = self.steps = self.gradients = 0
+        self.elapsed_before = 0.0
+        resume_offset = self._resume() if args.resume else None
+        self.log = self.progress = None
+        if self.rank == 0:
+            self.log = RunLog(self.out_dir, self.cfg, resume_offset)
+            self.progress = Progress(args.rounds, enabled=not args.no_progress)
+            self.progress.update(self.round)
+            print(f"[{task.name}] {args.algorithm}, {self.n} robot(s), {self.cfg['parameters']} parameters; data: "
+                  f"{self.robot.describe.get('source', '')}; run dir: {self.out_dir}"
+                  + (f"; resumed at round {self.round}" if self.round else ""), flush=True)
+        self.start = time.perf_counter() - self.elapsed_before
 
-    # every rank must name the same run directory: rank 0's clock decides
-    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(runtime.broadcast_int(int(time.time()))))
-    out_dir = args.out or os.path.join("runs", f"{task.name}-{args.algorithm}-{stamp}")
-    log = progress = None
-    if rank == 0:
-        log = RunLog(out_dir, cfg)
-        progress = Progress(args.rounds, enabled=not args.no_progress)
-        print(f"[{task.name}] {args.algorithm}, {n} robot(s), {cfg['parameters']} parameters; data: "
-              f"{robot.describe.get('source', '')}; run dir: {out_dir}", flush=True)
+    def _join_team(self):
+        args = self.args
+        if self.simulated:
+            if self.centralized:
+                raise SystemExit("error: --algorithm centralized runs as one process; it takes no --backend sim")
+            if not args.robots or args.robots < 1:
+                raise SystemExit("error: --backend sim needs --robots N (N >= 1)")
+            self.rank, self.n = 0, args.robots
+            return
+        runtime.init(timeout=args.timeout)
+        self.rank, self.n = runtime.rank(), runtime.world_size()
+        if args.robots is not None and args.robots != self.n:
+            raise SystemExit(f"error: --robots {args.robots} but torchrun started {self.n} processes")
+        if self.centralized and self.n != 1:
+            raise SystemExit(f"error: --algorithm centralized runs as one process (got {self.n}); start it "
+                             "with python, not torchrun")
 
-    start = time.perf_counter()
-    steps = gradients = 0
+    def _build_optimizer(self):
+        args, opt_cfg = self.args, dict(self.opt_cfg)
+        lr_final = opt_cfg.pop("lr_final", None)
+        self.graph = None
+        if self.centralized:
+            from .optimizer import INNER_OPTIMIZERS
+            self.opt = INNER_OPTIMIZERS[opt_cfg.get("inner", "adam")](self.model.parameters(), lr=opt_cfg["lr"])
+        else:
+            self.graph = make_topology(args.topology, self.n, args.seed)
+            topology = self.graph if not args.link_failure else topo.unreliable(self.graph, args.link_failure,
+                                                                                 args.seed)
+            self.opt = DecentralizedOptimizer(self.model.parameters(), algorithm=args.algorithm, topology=topology,
+                                              network=SimNetwork(self.n) if self.simulated else None, **opt_cfg)
+        self.schedule = torch.optim.lr_scheduler.LambdaLR(self.opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))
+        self.cfg["optimizer"]["lr_final"] = lr_final
 
-    def evaluate(round_: int) -> bool:
+    def _describe(self):
+        cfg, args = self.cfg, self.args
+        cfg["graph"] = describe_graph(self.graph) if self.graph is not None else None
+        cfg["data"] = self.robot.describe
+        cfg["parameters"] = sum(p.numel() for p in self.model.parameters()) // (self.n if self.simulated else 1)
+        cfg["versions"] = {"torch": torch.__version__, "python": platform.python_version()}
+        cfg["label"] = args.label or (args.algorithm if self.centralized or args.topology == self.task.default_topology
+                                      else f"{args.algorithm} ({args.topology})")
+
+    # -- checkpoints --------------------------------------------------------------------------------
+    def _state(self) -> dict:
+        return {"config": resumable_config(self.cfg), "round": self.round, "steps": self.steps,
+                "gradients": self.gradients, "elapsed": time.perf_counter() - self.start,
+                "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
+                "schedule": self.schedule.state_dict(),
+                "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
+                "task": self.robot.state() if self.robot.state else None,
+                "log_offset": self.log.position() if self.log is not None else None}
+
+    def _save_checkpoint(self) -> None:
+        self.checkpoints.save(self.round, self._state())
+
+    def _resume(self) -> Optional[int]:
+        """Load the last checkpoint every robot has; returns rank 0's log position (None: fresh start)."""
+        mine = self.checkpoints.rounds()
+        latest = mine[-1] if mine else -1
+        common = latest if self.simulated else runtime.allreduce_min_int(latest)
+        if common < 0:
+            return 0 if self.rank == 0 else None  # nothing saved yet: start over, cutting any partial log
+        state = self.checkpoints.load(common)
+        mine_cfg, theirs = resumable_config(self.cfg), state["config"]
+        if theirs != mine_cfg:
+            diff = sorted(k for k in set(mine_cfg) | set(theirs) if mine_cfg.get(k) != theirs.get(k))
+            raise SystemExit(f"error: {self.checkpoints.path(common)} was written by a run with another "
+                             f"configuration (differs in: {', '.join(diff)}); use a new --out")
+        self.model.load_state_dict(state["model"])
+        self.opt.load_state_dict(state["optimizer"])
+        self.schedule.load_state_dict(state["schedule"])
+        torch.set_rng_state(state["rng"]["torch"])
+        np.random.set_state(state["rng"]["numpy"])
+        random.setstate(state["rng"]["python"])
+        if self.robot.load_state and state["task"] is not None:
+            self.robot.load_state(state["task"])
+        self.round, self.steps, self.gradients = state["round"], state["steps"], state["gradients"]
+        self.elapsed_before = state["elapsed"]
+        return state["log_offset"]
+
+    # -- evaluation and training --------------------------------------------------------------------
+    def evaluate(self) -> bool:
         """Log one row (rank 0); True when --stop-at is reached (the same answer on every rank)."""
-        model.eval()
+        task, opt = self.task, self.opt
+        self.model.eval()
         with torch.no_grad():
-            metrics = robot.evaluate()
-        model.train()
+            metrics = self.robot.evaluate()
+        self.model.train()
         local_rows = metrics if isinstance(metrics, list) else [metrics]
-        if centralized:
+        if self.centralized:
             rows, vectors, traffic = local_rows, None, [(0, 0, 0)]
         else:
             names = list(task.metrics)
             local = torch.tensor([[row[m] for m in names] + list(t) for row, t in
                                   zip(local_rows, opt.local_traffic())], dtype=torch.float64)
-            gathered = opt.gather(local if simulated else local[0])
+            gathered = opt.gather(local if self.simulated else local[0])
             vectors = opt.gather(opt.flat.detach())
             if gathered is None:
                 return bool(runtime.broadcast_int(0))
             rows = [dict(zip(names, g[:len(names)].tolist())) for g in gathered]
             traffic = [tuple(int(x) for x in g[len(names):].tolist()) for g in gathered]
-        row = {"round": round_, "steps": steps, "gradient_evaluations": gradients,
+        row = {"round": self.round, "steps": self.steps, "gradient_evaluations": self.gradients,
                "bytes": sum(t[0] for t in traffic), "payload_bytes": sum(t[1] for t in traffic),
-               "monitor_bytes": sum(t[2] for t in traffic), "wall_time": time.perf_counter() - start,
-               "communication_seconds": 0.0 if centralized else opt.stats()["communication_seconds"],
+               "monitor_bytes": sum(t[2] for t in traffic), "wall_time": time.perf_counter() - self.start,
+               "communication_seconds": 0.0 if self.centralized else opt.stats()["communication_seconds"],
                "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
         row.update(summarize(rows))
-        log.append(row)
-        progress.show(row, task.metrics[0])
+        self.log.append(row)
+        self.progress.show(row, task.metrics[0])
         reached = False
-        if args.stop_at is not None:
+        if self.args.stop_at is not None:
             mean = row[f"{task.metrics[0]}_mean"]
-            reached = mean >= args.stop_at if task.higher_is_better else mean <= args.stop_at
-        return bool(runtime.broadcast_int(int(reached))) if not (centralized or simulated) else reached
+            reached = mean >= self.args.stop_at if task.higher_is_better else mean <= self.args.stop_at
+        return bool(runtime.broadcast_int(int(reached))) if not (self.centralized or self.simulated) else reached
 
-    def closure():
-        opt.zero_grad()
-        loss = robot.next_loss()
+    def closure(self):
+        self.opt.zero_grad()
+        loss = self.robot.next_loss()
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"rank {rank}, round {round_}: training loss is {float(loss)}")
+            raise FloatingPointError(f"rank {self.rank}, round {self.round}: training loss is {float(loss)}")
         loss.backward()
         return loss
 
-    round_, stopped = 0, False
-    while round_ < args.rounds:
-        if round_ % args.eval_every == 0 and evaluate(round_):
-            stopped = True
-            break
-        # one communication round: the algorithm's local steps (one step for centralized)
+    def train_round(self) -> None:
+        """One communication round: the algorithm's local steps (one step for centralized)."""
         while True:
-            opt.step(closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
-            steps += 1
-            gradients = steps if centralized else opt.gradient_evaluations
-            if centralized or opt.round_completed:
+            self.opt.step(self.closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
+            self.steps += 1
+            self.gradients = self.steps if self.centralized else self.opt.gradient_evaluations
+            if self.centralized or self.opt.round_completed:
                 break
-        round_ += 1
-        schedule.step()
-        if progress is not None:
-            progress.update(1)
-    if not stopped:
-        evaluate(round_)
+        self.round += 1
+        self.schedule.step()
+        if self.progress is not None:
+            self.progress.update(1)
 
-    models_dir = os.path.join(out_dir, "models")
-    os.makedirs(models_dir, exist_ok=True)
-    if simulated:
-        for i in range(n):
-            torch.save(robot.save(i), os.path.join(models_dir, f"robot{i}.pt"))
-    else:
-        torch.save(model.state_dict(), os.path.join(models_dir, f"robot{rank}.pt"))
-    if rank == 0:
-        progress.close()
-        log.close()
-        summary = {k: v for k, v in (opt.stats().items() if not centralized else [])
-                   if k in ("round", "bytes_sent", "gradient_evaluations")}
-        print(f"[{task.name}] done in {time.perf_counter() - start:.1f} s; this process: {summary}; log: "
-              f"{os.path.join(out_dir, 'log.jsonl')}", flush=True)
-    if not simulated:
-        runtime.shutdown()
-    return out_dir
+    def run(self) -> str:
+        args, resumed_at = self.args, self.round
+        stopped = False
+        while self.round < args.rounds:
+            if self.round % args.eval_every == 0 and not (self.round == resumed_at and resumed_at > 0):
+                if self.evaluate():
+                    stopped = True
+                    break
+            if args.checkpoint_every and self.round % args.checkpoint_every == 0 and self.round > resumed_at:
+                self._save_checkpoint()
+            self.train_round()
+        if not stopped:
+            self.evaluate()
+        self._finish()
+        return self.out_dir
+
+    def _finish(self) -> None:
+        models_dir = os.path.join(self.out_dir, "models")
+        os.makedirs(models_dir, exist_ok=True)
+        if self.simulated:
+            for i in range(self.n):
+                torch.save(self.robot.save(i), os.path.join(models_dir, f"robot{i}.pt"))
+        else:
+            torch.save(self.model.state_dict(), os.path.join(models_dir, f"robot{self.rank}.pt"))
+        if self.rank == 0:
+            self.progress.close()
+            self.log.close()
+            summary = {k: v for k, v in (self.opt.stats().items() if not self.centralized else [])
+                       if k in ("round", "bytes_sent", "gradient_evaluations")}
+            print(f"[{self.task.name}] done in {time.perf_counter() - self.start:.1f} s; this process: {summary}; "
+                  f"log: {self.log.path}", flush=True)
+        if not self.simulated:
+            runtime.shutdown()
+
+
+def run(task: Task, argv: Optional[List[str]] = None) -> str:
+    """Parse flags, train, log. Returns the run directory."""
+    return Session(task, build_parser(task).parse_args(argv)).run()

@@ -52,11 +52,26 @@ def init(backend: str = "gloo", timeout: float = DEFAULT_TIMEOUT_S, threads: int
             missing = sorted(set(_TORCHRUN_VARS) - set(present))
             raise RuntimeError(f"cd.init(): environment has {present} but lacks {missing}; "
                                "start robots with `torchrun --nproc_per_node N script.py`")
+        else:
+            kwargs.update(_attempt_store(float(timeout)))
     dist.init_process_group(**kwargs)
     _STATE["timeout"] = float(timeout)
 
 
 _STATE = {"timeout": DEFAULT_TIMEOUT_S}
+
+
+def _attempt_store(timeout: float) -> dict:
+    """torchrun's store with a key prefix per restart attempt. A `--max-restarts` restart reuses the
+    agent's store, and gloo would otherwise read the dead workers' addresses of the previous attempt
+    (connectFullMesh: connection refused)."""
+    rank, size = int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    agent_store = os.environ.get("TORCHELASTIC_USE_AGENT_STORE", "").lower() == "true"
+    store = dist.TCPStore(os.environ["MASTER_ADDR"], int(os.environ["MASTER_PORT"]), size,
+                          is_master=(rank == 0 and not agent_store),
+                          timeout=datetime.timedelta(seconds=timeout))
+    attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0")
+    return {"store": dist.PrefixStore(f"cocol_dist/attempt_{attempt}", store), "rank": rank, "world_size": size}
 
 
 def timeout() -> float:
@@ -101,4 +116,13 @@ def broadcast_int(value: int, src: int = 0) -> int:
         return value
     t = torch.tensor([value], dtype=torch.int64)
     dist.broadcast(t, src)
+    return int(t.item())
+
+
+def allreduce_min_int(value: int) -> int:
+    """The smallest of the ranks' integers, on every rank (setup only, e.g. the common checkpoint)."""
+    if not dist.is_initialized() or dist.get_world_size() == 1:
+        return value
+    t = torch.tensor([value], dtype=torch.int64)
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
     return int(t.item())

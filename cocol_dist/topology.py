@@ -428,6 +428,48 @@ def random_geometric_schedule(
     return Resampled(functools.partial(random_geometric, n, fiedler, tol), seed, period)
 
 
+class UnreliableLinks:
+    """A topology whose every edge fails independently with probability `p` in each round.
+
+    The surviving graph of round r depends only on (seed, r) and the base topology's graph of round r,
+    so every rank drops the same links without communicating; mixing weights are then computed on the
+    surviving graph (Metropolis by default). Rounds may be disconnected.
+    """
+
+    time_varying = True
+
+    def __init__(self, topology, p: float, seed: int = 0):
+        if not 0.0 <= float(p) < 1.0:
+            raise TopologyError(f"link failure probability must be in [0, 1), got {p!r}")
+        self.base = as_schedule(topology)
+        self.p = float(p)
+        self.seed = _positive_int(seed, "seed", minimum=0)
+        self._last: Optional[tuple] = None
+
+    def __call__(self, round: int) -> nx.Graph:
+        r = _round_index(round)
+        if self._last is not None and self._last[0] == r:
+            return self._last[1]
+        base = self.base(r)
+        edges = sorted((min(u, v), max(u, v)) for u, v in base.edges())
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, r]))
+        keep = rng.random(len(edges)) >= self.p
+        graph = nx.Graph()
+        graph.add_nodes_from(sorted(base.nodes()))
+        graph.add_edges_from(e for e, k in zip(edges, keep) if k)
+        graph = nx.freeze(graph)
+        self._last = (r, graph)
+        return graph
+
+    def __repr__(self) -> str:
+        return f"UnreliableLinks({self.base!r}, p={self.p}, seed={self.seed})"
+
+
+def unreliable(topology, p: float, seed: int = 0) -> UnreliableLinks:
+    """Drop each edge of `topology` (graph or schedule) with probability p each round (seeded)."""
+    return UnreliableLinks(topology, p, seed)
+
+
 def as_schedule(topology) -> Callable[[int], nx.Graph]:
     """Normalise a topology: graph -> :class:`Static`, callable -> time-varying.
 
@@ -436,7 +478,7 @@ def as_schedule(topology) -> Callable[[int], nx.Graph]:
     """
     if isinstance(topology, nx.Graph):
         return Static(topology)
-    if isinstance(topology, (Static, TimeVarying, Resampled)):
+    if isinstance(topology, (Static, TimeVarying, Resampled, UnreliableLinks)):
         return topology
     if callable(topology):
         return TimeVarying(topology)

@@ -209,3 +209,29 @@ def _no_inner(rank, n):
 def test_dsgt_refuses_an_inner_optimizer():
     kind, msg = run_group(_no_inner, 1)[0]
     assert kind == "ValueError" and "dsgt takes no inner optimizer" in msg
+
+
+def _resume_with_schedule(rank, n, saved):
+    theta = torch.nn.Parameter(torch.ones(2, dtype=torch.float64))
+    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 ** k)
+    if saved is not None:
+        theta.data.copy_(saved["theta"])
+        opt.load_state_dict(saved["opt"])
+        sched.load_state_dict(saved["sched"])
+    out = []
+    for _ in range(3):
+        opt.zero_grad()
+        theta.sum().backward()
+        opt.step()
+        sched.step()
+        out.append(float(theta[0]))
+    return out, {"theta": theta.detach().clone(), "opt": opt.state_dict(), "sched": sched.state_dict()}
+
+
+def test_a_scheduler_keeps_driving_the_steps_after_load_state_dict():
+    first, saved = run_group(_resume_with_schedule, 1, None)[0]
+    resumed, _ = run_group(_resume_with_schedule, 1, saved)[0]
+    # lr 0.1·0.5^k continues at k = 3, 4, 5 after the resume
+    assert resumed[0] == pytest.approx(first[-1] - 0.1 * 0.5 ** 3, abs=1e-15)
+    assert resumed[2] == pytest.approx(first[-1] - 0.1 * (0.5 ** 3 + 0.5 ** 4 + 0.5 ** 5), abs=1e-15)

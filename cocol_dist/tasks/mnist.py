@@ -87,6 +87,14 @@ class Batches:
         idx = self._indices(self.batch_size)
         return self.images[idx], self.labels[idx]
 
+    def state(self) -> dict:
+        return {"generator": self.generator.get_state(), "order": self.order.clone(), "position": self.position,
+                "epoch": self.epoch}
+
+    def load_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+        self.order, self.position, self.epoch = state["order"].clone(), state["position"], state["epoch"]
+
 
 class MNISTTask(Task):
     """Collaborative MNIST classification: one digit class per robot on a ring (the paper's Fig. 2).
@@ -172,7 +180,8 @@ class MNISTTask(Task):
             return {"accuracy": correct / len(val_labels), "loss": nll / len(val_labels)}
 
         describe.update(train_images_this_robot=int(len(batches.labels)), classes_this_robot=classes)
-        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=describe)
+        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=describe,
+                     state=batches.state, load_state=batches.load_state)
 
     def team(self, cfg, n, vectorize=True):
         """All n robots in one process (simulated network): stacked model, stacked batches."""
@@ -200,4 +209,6 @@ class MNISTTask(Task):
         describe.update(train_images_per_robot=[int(len(b.labels)) for b, _ in robots],
                         classes_per_robot=[c for _, c in robots])
         return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=describe,
-                     save=lambda i: model.robot_state_dict(i))
+                     save=lambda i: model.robot_state_dict(i),
+                     state=lambda: [b.state() for b, _ in robots],
+                     load_state=lambda states: [b.load_state(s) for (b, _), s in zip(robots, states)])
