@@ -50,13 +50,14 @@ def main():
     ap.add_argument("--runs", default=os.path.join(ROOT, "runs", "mnist_ring"), help="where the run dirs go")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"), help="where mnist.md and plots go")
     ap.add_argument("--only", nargs="*", help="run only these jobs (others must already exist)")
+    ap.add_argument("--report-only", action="store_true", help="rewrite the page from existing runs")
     args = ap.parse_args()
 
     jobs = commands(args.rounds, args.seed, args.runs, args.data_dir)
     env = dict(os.environ, OMP_NUM_THREADS="1")
     timings = {}
     for name, cmd in jobs.items():
-        if args.only and name not in args.only:
+        if args.report_only or (args.only and name not in args.only):
             continue
         log = os.path.join(jobs[name][jobs[name].index("--out") + 1], "log.jsonl")
         if os.path.exists(log):
@@ -80,10 +81,36 @@ def main():
     table = report.markdown_table(main_runs, "accuracy", THRESHOLDS)
     rows = {os.path.basename(p): report.load_run(p).rows[-1] for p in main_runs + modes[1:]}
     config = json.load(open(os.path.join(args.runs, "cocol", "config.json")))
-    write_markdown(args, jobs, timings, table, modes_table, rows, config, written)
+    findings = compare([os.path.join(args.runs, n) for n in ALGORITHMS + ["cocol-fresh"]])
+    write_markdown(args, jobs, timings, table, modes_table, rows, config, written, findings)
 
 
-def write_markdown(args, jobs, timings, table, modes_table, rows, config, written):
+def compare(paths):
+    """Sentences computed from the runs: who needs the fewest bytes to each threshold, CoCoL vs DiNNO,
+    and the gradient work behind each run."""
+    runs = {os.path.basename(p): report.load_run(p) for p in paths}
+    table = {r["run"]: r for r in report.threshold_table(list(runs.values()), "accuracy", THRESHOLDS)}
+    names = {os.path.basename(p): run.label for p, run in zip(paths, runs.values())}
+    out = []
+    for i, thr in enumerate(THRESHOLDS):
+        reached = sorted((t["thresholds"][i]["mb"], n) for n, t in table.items()
+                         if t["thresholds"][i]["mb"] is not None and n != names["cocol-fresh"])
+        if not reached:
+            continue
+        order = ", ".join(f"{n} {mb:,.0f} MB" for mb, n in reached)
+        line = f"- To {thr:.0%}: {order}"
+        c, d = (table[names[k]]["thresholds"][i]["mb"] for k in ("cocol", "dinno"))
+        if c is not None and d is not None:
+            line += f"; CoCoL needs {c / d:.2f}× DiNNO's bytes"
+        out.append(line + ".")
+    grads = {k: run.rows[-1]["gradient_evaluations"] / max(1, run.rows[-1]["round"]) for k, run in runs.items()}
+    out.append("- Gradient evaluations per robot and round: " +
+               ", ".join(f"{names[k]} {g:.1f}" for k, g in grads.items()) +
+               f" (K-GT computes {grads['kgt'] / grads['cocol']:.1f}× CoCoL's gradients per byte sent).")
+    return "\n".join(out)
+
+
+def write_markdown(args, jobs, timings, table, modes_table, rows, config, written, findings):
     final = "\n".join(
         f"| {name} | {r['accuracy_mean']:.4f} | {r['accuracy_min']:.4f} | {r['loss_mean']:.4f} | "
         f"{r['bytes'] / 1e6:,.0f} | {r['gradient_evaluations']} | {r['consensus_error']:.3g} | "
@@ -109,6 +136,10 @@ Bytes are the algorithm traffic summed over all 10 robots, headers included, fro
 ## Rounds and megabytes to reach a mean validation accuracy
 
 {table}
+
+## Findings (computed from the runs above)
+
+{findings}
 
 ## Final state (after round {args.rounds})
 
