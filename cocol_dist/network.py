@@ -183,11 +183,13 @@ class ProcessGroupNetwork:
         try:
             work.wait(timeout=datetime.timedelta(seconds=self.timeout))
         except RuntimeError as exc:  # gloo reports timeouts and closed peers as RuntimeError
-            reason = "timed out" if "imed out" in str(exc) else "failed"
-            raise NeighborTimeout(
-                f"rank {self.rank}, round {round}: {what} neighbour rank {peer} {reason} after "
-                f"{self.timeout:g} s (has it crashed, stalled or fallen behind?) [{str(exc).splitlines()[0][:160]}]"
-            ) from None
+            detail = str(exc).splitlines()[0]
+            if "imed out" in detail:
+                reason = f"did not answer within {self.timeout:g} s (stalled, or fallen behind?)"
+            else:
+                reason = "closed the connection (has it crashed?)"
+            raise NeighborTimeout(f"rank {self.rank}, round {round}: {what} neighbour rank {peer}: it {reason} "
+                                  f"[{detail[:160]}]") from None
 
     def _check_header(self, hdr: torch.Tensor, peer: int, channel: int, round: int, graph_hash: int,
                       numel: int, dtype: torch.dtype) -> None:

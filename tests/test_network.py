@@ -1,4 +1,5 @@
 """The exchange path over real gloo groups: mixing, header checks, timeouts, gather."""
+import os
 import time
 
 import pytest
@@ -108,3 +109,19 @@ def test_inbox_mix_is_rank_ordered_weighted_sum():
     inbox = Inbox(plan, own=[torch.tensor([2.0])], received={0: [torch.tensor([4.0])], 2: [torch.tensor([8.0])]})
     assert inbox.mix()[0].item() == 0.25 * 4 + 0.5 * 2 + 0.25 * 8
     assert inbox.neighbor_sum()[0].item() == 12.0
+
+
+def _crashing_neighbour(rank, n):
+    if rank == 1:
+        time.sleep(0.5)
+        os._exit(3)  # dies without a word
+    return _exchange_once(rank, n, lambda r, n: cd.topology.ring(n), lambda r: 4, lambda r: 0)
+
+
+def test_crashed_neighbour_is_named_at_once_not_after_the_timeout():
+    t0 = time.monotonic()
+    errors = run_group(_crashing_neighbour, 3, comm_timeout=60, expect_failure=True)
+    assert time.monotonic() - t0 < 30  # far below the 60 s timeout
+    for r in (0, 2):
+        name, msg = errors[r]
+        assert name == "NeighborTimeout" and "neighbour rank 1" in msg and f"rank {r}, round 0" in msg, msg
