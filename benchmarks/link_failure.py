@@ -54,12 +54,12 @@ def main():
         report.plot_metric([paths[(alg, p)] for p in args.p], "accuracy", x="round",
                            out_png=os.path.join(figures, f"{alg}_accuracy_vs_rounds.png"),
                            title=f"{alg}: accuracy under link failures")
-    half = args.rounds // 2
-    lines = []
+    lines, half = [], args.rounds // 2
     for alg in args.algorithms:
         for p in args.p:
             rows = report.load_run(paths[(alg, p)]).rows
-            mid = next(r for r in rows if r["round"] >= half)
+            mid = next(r for r in rows if r["round"] >= args.rounds // 2)
+            half = mid["round"]  # the first evaluation at or after the middle of the run
             last = rows[-1]
             lines.append(f"| {alg} | {p:g} | {mid['accuracy_mean']:.4f} | {last['accuracy_mean']:.4f} | "
                          f"{last['accuracy_min']:.4f} | {last['consensus_error']:.3g} | {last['bytes'] / 1e9:.2f} |")
