@@ -58,7 +58,11 @@ def main():
     ap.add_argument("--data-dir", default=None)
     ap.add_argument("--runs", default=os.path.join(ROOT, "runs", "scaling"))
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"))
+    ap.add_argument("--report-only", action="store_true", help="rewrite scaling.md from the finished runs")
     args = ap.parse_args()
+    if args.report_only:
+        write_markdown(args)
+        return
 
     env = dict(os.environ, OMP_NUM_THREADS="1")
     jobs = [(alg, n, "sim") for n in args.robots for alg in args.algorithms]
@@ -66,7 +70,8 @@ def main():
     for alg, n, backend in jobs:
         out = os.path.join(args.runs, f"{backend}-n{n}-{alg}")
         if os.path.exists(os.path.join(out, "done")):
-            continue
+            if read_done(out)["settings"] in (None, settings(args)):
+                continue  # finished with these settings
         if os.path.exists(out):
             subprocess.run(["rm", "-rf", out], check=True)
         cmd = command(alg, n, backend, args, out)
@@ -74,9 +79,19 @@ def main():
         t0 = time.perf_counter()
         subprocess.run(cmd, cwd=ROOT, env=env, check=True)
         with open(os.path.join(out, "done"), "w") as f:
-            f.write(f"{time.perf_counter() - t0:.1f}\n")
+            json.dump({"seconds": time.perf_counter() - t0, "settings": settings(args)}, f)
         write_markdown(args)  # keep the page current as runs finish
     write_markdown(args)
+
+
+def settings(args) -> dict:
+    return {"target": args.target, "max_rounds": args.max_rounds, "seed": args.seed, "data_dir": args.data_dir}
+
+
+def read_done(path) -> dict:
+    done = json.loads(open(os.path.join(path, "done")).read())
+    # an early format held the wall seconds alone
+    return done if isinstance(done, dict) else {"seconds": float(done), "settings": None}
 
 
 def result(path, target):
@@ -86,7 +101,7 @@ def result(path, target):
 
 
 def write_markdown(args):
-    lines, graphs, wall = [], {}, {}
+    lines, graphs, wall, hits = [], {}, {}, {}
     for backend in ("sim", "gloo"):
         for n in args.robots:
             for alg in args.algorithms:
@@ -95,9 +110,10 @@ def write_markdown(args):
                     continue
                 run, hit = result(path, args.target)
                 graphs[n] = run.config["graph"]
-                wall[(backend, n, alg)] = float(open(os.path.join(path, "done")).read())
+                wall[(backend, n, alg)] = read_done(path)["seconds"]
                 last = run.rows[-1]
                 paper = PAPER_GB.get(alg, {}).get(n)
+                hits[(backend, n, alg)] = hit
                 lines.append(
                     f"| {n} | {alg} | {backend} | "
                     f"{'%.2f' % (hit['bytes'] / 1e9) if hit else 'never'} | {hit['round'] if hit else 'never'} | "
@@ -117,8 +133,16 @@ def write_markdown(args):
             break
     source = cfg["data"]["source"] if cfg else "(no run finished yet)"
     cmd = "python benchmarks/scaling.py " + " ".join(
-        [f"--robots {' '.join(map(str, args.robots))}", f"--target {args.target}", f"--max-rounds {args.max_rounds}"]
-        + ([f"--gloo-up-to {args.gloo_up_to}"] if args.gloo_up_to else []))
+        [f"--robots {' '.join(map(str, args.robots))}", f"--algorithms {' '.join(args.algorithms)}",
+         f"--target {args.target}", f"--max-rounds {args.max_rounds}", f"--seed {args.seed}"]
+        + ([f"--gloo-up-to {args.gloo_up_to}"] if args.gloo_up_to else [])
+        + ([f"--data-dir {args.data_dir}"] if args.data_dir else []))
+    versus = []
+    for n in args.robots:
+        c, d = hits.get(("sim", n, "cocol")), hits.get(("sim", n, "dinno"))
+        if c and d:
+            versus.append(f"| {n} | {c['round']} | {d['round']} | {c['round'] / d['round']:.2f} | "
+                          f"{c['bytes'] / d['bytes']:.2f} |")
     text = f"""# Scaling: bandwidth to {args.target:.0%} mean accuracy for N robots (paper Table I)
 
 Produced by `{cmd}` on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}.
@@ -128,8 +152,8 @@ experiment-spec §3.4/§3.6), float32 messages without quantization, 64-byte hea
 
 **Threshold.** The paper reports 95 % on the full 60k/10k MNIST. With only the offline 10k test set (8,333
 training images, 1,667 for validation) we use {args.target:.0%} for every algorithm: a level the
-tracking methods reach within the round budget on this smaller training set (at N = 10 on a ring CoCoL
-ends near 97 %, see mnist.md) while the differences between methods remain visible. Our figures are
+methods can reach within the round budget on this smaller training set (see the final accuracies
+below and mnist.md), while the differences between them remain visible. Our figures are
 therefore not comparable to the paper's in absolute value — the paper also used 16-bit messages (half
 our bytes per entry) — only the ordering and the growth with N are.
 
@@ -139,6 +163,15 @@ our bytes per entry) — only the ordering and the growth with N are.
 | N | algorithm | backend | GB to target | rounds | final mean accuracy | paper GB (95 %) | wall s |
 |---|---|---|---:|---:|---:|---:|---:|
 {chr(10).join(lines)}
+
+## CoCoL vs DiNNO
+
+CoCoL sends two vectors per round (θ̂ and y), DiNNO one (θ): CoCoL needs fewer bytes exactly when it
+reaches the target in fewer than half of DiNNO's rounds.
+
+| N | CoCoL rounds | DiNNO rounds | rounds ratio | bytes ratio |
+|---|---:|---:|---:|---:|
+{chr(10).join(versus)}
 
 ## Graphs actually used (one per N, shared by all algorithms; λ₂ computed exactly, dense eigensolver)
 
