@@ -353,9 +353,12 @@ class Session:
             from .optimizer import INNER_OPTIMIZERS
             self.opt = INNER_OPTIMIZERS[opt_cfg.get("inner", "adam")](self.model.parameters(), lr=opt_cfg["lr"])
         else:
-            self.graph = make_topology(args.topology, self.n, args.seed)
-            topology = self.graph if not args.link_failure else topo.unreliable(self.graph, args.link_failure,
-                                                                                 args.seed)
+            try:
+                self.graph = make_topology(args.topology, self.n, args.seed)
+                topology = self.graph if not args.link_failure else topo.unreliable(self.graph, args.link_failure,
+                                                                                     args.seed)
+            except topo.TopologyError as exc:
+                raise SystemExit(f"error: {exc}") from None
             self.opt = DecentralizedOptimizer(self.model.parameters(), algorithm=args.algorithm, topology=topology,
                                               network=SimNetwork(self.n) if self.simulated else None, **opt_cfg)
         self.schedule = torch.optim.lr_scheduler.LambdaLR(self.opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))

@@ -99,8 +99,14 @@ def world_size() -> int:
 
 
 def shutdown() -> None:
-    """Leave the process group (safe to call twice)."""
+    """Leave the process group (safe to call twice). The robots first wait for each other, so none
+    tears its connections down while a neighbour still talks to it."""
     if dist.is_initialized():
+        try:
+            if dist.get_world_size() > 1:
+                dist.barrier()
+        except RuntimeError:  # a neighbour is already gone: leave anyway
+            pass
         dist.destroy_process_group()
 
 

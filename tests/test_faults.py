@@ -5,7 +5,6 @@ import subprocess
 import sys
 import time
 
-import networkx as nx
 import numpy as np
 import psutil
 import pytest
@@ -13,9 +12,9 @@ import torch
 
 import cocol_dist as cd
 from cocol_dist import runner
-from cocol_dist.data import mnist as data
 from cocol_dist.tasks.mnist import MNISTTask
 from harness import run_group
+from synthetic import write_mnist_test_set
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VOLATILE = ("wall_time", "communication_seconds")
@@ -23,13 +22,7 @@ VOLATILE = ("wall_time", "communication_seconds")
 
 @pytest.fixture(scope="module")
 def mnist_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("mnist")
-    rng = np.random.default_rng(2)
-    labels = np.repeat(np.arange(10), 40).astype(np.uint8)
-    images = rng.integers(0, 255, size=(len(labels), 28, 28)).astype(np.uint8)
-    data.write_idx(d / "t10k-images-idx3-ubyte", images, compress=False)
-    data.write_idx(d / "t10k-labels-idx1-ubyte", labels, compress=False)
-    return str(d)
+    return write_mnist_test_set(tmp_path_factory.mktemp("mnist"), per_class=40, seed=2)
 
 
 def rows(out):
@@ -156,3 +149,43 @@ def test_link_failure_flag_cuts_the_traffic_and_training_goes_on(mnist_dir, tmp_
     full, lossy = final(0.0), final(0.5)
     assert lossy["bytes"] < 0.65 * full["bytes"] and lossy["round"] == 20
     assert np.isfinite(lossy["loss_mean"])
+
+
+@pytest.mark.parametrize("extra,text", [
+    (["--rounds", "0"], "--rounds and --eval-every must be >= 1"),
+    (["--link-failure", "1.5"], "link failure probability must be in [0, 1)"),
+])
+def test_bad_run_flags_end_with_one_line(mnist_dir, tmp_path, extra, text):
+    argv = ["--backend", "sim", "--robots", "3", "--data-dir", mnist_dir, "--no-progress",
+            "--out", str(tmp_path / "x"), "--rounds", "2"] + extra
+    with pytest.raises(SystemExit, match=text.replace("[", r"\[").replace(")", r"\)")):
+        runner.run(MNISTTask(), argv)
+
+
+def test_an_existing_run_directory_is_never_overwritten(mnist_dir, tmp_path):
+    argv = ["--backend", "sim", "--robots", "3", "--data-dir", mnist_dir, "--no-progress", "--rounds", "2",
+            "--out", str(tmp_path / "x")]
+    runner.run(MNISTTask(), argv)
+    before = open(tmp_path / "x" / "log.jsonl").read()
+    with pytest.raises(SystemExit, match="already holds a run; choose another --out or pass --resume"):
+        runner.run(MNISTTask(), argv)
+    assert open(tmp_path / "x" / "log.jsonl").read() == before
+
+
+def test_resume_without_a_common_checkpoint_is_named(mnist_dir, tmp_path):
+    out = str(tmp_path / "r")
+    runner.run(MNISTTask(), _flags(mnist_dir, out, rounds=10)[1:] + ["--backend", "sim", "--robots", "3"])
+    team = os.path.join(out, "checkpoints", "team")
+    for f in os.listdir(team):
+        os.rename(os.path.join(team, f), os.path.join(team, f.replace("round", "round9")))  # a round nobody has
+    session = runner.Session.__new__(runner.Session)
+    session.checkpoints = runner.Checkpoints(out, "team")
+    with pytest.raises(SystemExit, match="the robots have no common checkpoint"):
+        session.checkpoints.load(5)
+
+
+def test_non_finite_training_loss_stops_with_rank_and_round(mnist_dir, tmp_path):
+    argv = ["--backend", "sim", "--robots", "3", "--data-dir", mnist_dir, "--no-progress", "--rounds", "3",
+            "--out", str(tmp_path / "x"), "--lr", "1e30", "--inner", "sgd"]
+    with pytest.raises(FloatingPointError, match=r"rank 0, round \d+: (training loss is|non-finite values)"):
+        runner.run(MNISTTask(), argv)

@@ -125,3 +125,27 @@ def test_crashed_neighbour_is_named_at_once_not_after_the_timeout():
     for r in (0, 2):
         name, msg = errors[r]
         assert name == "NeighborTimeout" and "neighbour rank 1" in msg and f"rank {r}, round 0" in msg, msg
+
+
+def _mixed(rank, n):
+    net = ProcessGroupNetwork()
+    plan = RoundPlanner(cd.topology.ring(n), n, rank).plan(0)
+    try:
+        net.exchange([torch.zeros(2), torch.zeros(2, dtype=torch.float64)], plan, ByteCounter())
+    except TypeError as exc:
+        return str(exc)
+
+
+def test_exchange_refuses_vectors_of_mixed_dtypes():
+    assert "one floating dtype" in run_group(_mixed, 2)[0]
+
+
+def test_a_different_dtype_is_reported_like_a_different_size():
+    errors = run_group(_exchange_dtype, 2, comm_timeout=3, expect_failure=True)
+    assert errors[0][0] == "MessageMismatch" and "which sent 4 torch.float64" in errors[0][1]
+
+
+def _exchange_dtype(rank, n):
+    net = ProcessGroupNetwork()
+    plan = RoundPlanner(cd.topology.ring(n), n, rank).plan(0)
+    net.exchange([torch.ones(4, dtype=torch.float32 if rank == 0 else torch.float64)], plan, ByteCounter())

@@ -235,3 +235,53 @@ def test_a_scheduler_keeps_driving_the_steps_after_load_state_dict():
     # lr 0.1·0.5^k continues at k = 3, 4, 5 after the resume
     assert resumed[0] == pytest.approx(first[-1] - 0.1 * 0.5 ** 3, abs=1e-15)
     assert resumed[2] == pytest.approx(first[-1] - 0.1 * (0.5 ** 3 + 0.5 ** 4 + 0.5 ** 5), abs=1e-15)
+
+
+def _more_errors(rank, n):
+    ring = cd.topology.ring(n)
+    p = lambda: [torch.nn.Parameter(torch.zeros(3))]
+    cases = {
+        "rho": lambda: cd.DecentralizedOptimizer(p(), algorithm="dinno", topology=ring, rho=0.0),
+        "rho_scaling": lambda: cd.DecentralizedOptimizer(p(), algorithm="dinno", topology=ring, rho_scaling=-1.0),
+        "outer_lr": lambda: cd.DecentralizedOptimizer(p(), algorithm="kgt", topology=ring, outer_lr=0.0),
+        "tracking elsewhere": lambda: cd.DecentralizedOptimizer(p(), algorithm="dinno", topology=ring,
+                                                                tracking_gradient="fresh"),
+        "allreduce weights": lambda: cd.DecentralizedOptimizer(p(), algorithm="allreduce", topology=ring,
+                                                               weights=cd.topology.metropolis_weights),
+        "no parameters": lambda: cd.DecentralizedOptimizer([], topology=ring),
+        "mixed dtypes": lambda: cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(2)),
+                                                          torch.nn.Parameter(torch.zeros(2, dtype=torch.float64))],
+                                                         topology=ring),
+        "inner options": lambda: cd.DecentralizedOptimizer(p(), topology=ring, inner_options={"momentum": 0.9}),
+        "not ours": lambda: cd.DecentralizedOptimizer(p(), topology=ring).load_state_dict(
+            torch.optim.SGD(p(), lr=0.1).state_dict()),
+    }
+    return {name: _raises(make) for name, make in cases.items()}
+
+
+def test_more_bad_input_gets_one_clear_error():
+    m = run_group(_more_errors, 3)[0]
+    expect = {
+        "rho": ("ValueError", "dinno: rho must be > 0"),
+        "rho_scaling": ("ValueError", "dinno: rho_scaling must be > 0"),
+        "outer_lr": ("ValueError", "kgt: outer_lr must be > 0"),
+        "tracking elsewhere": ("TypeError", "tracking_gradient applies to cocol only"),
+        "allreduce weights": ("ValueError", "it takes no weights="),
+        "no parameters": ("ValueError", "empty parameter list"),
+        "mixed dtypes": ("ValueError", "all parameters must share one dtype and device"),
+        "inner options": ("TypeError", "inner optimizer 'adam' rejected inner_options"),
+        "not ours": ("ValueError", "not a DecentralizedOptimizer state_dict"),
+    }
+    for case, (kind, text) in expect.items():
+        assert m[case] is not None, f"{case}: no error raised"
+        assert m[case][0] == kind and text in m[case][1], (case, m[case])
+
+
+def test_an_optimizer_before_init_says_to_call_init():
+    import subprocess
+    import sys
+    code = ("import torch, cocol_dist as cd\n"
+            "try:\n    cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(2))], topology=cd.topology.ring(1))\n"
+            "except Exception as e:\n    print(type(e).__name__, e)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout
+    assert "call cocol_dist.init() before building an optimizer" in out

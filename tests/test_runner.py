@@ -1,5 +1,4 @@
 """Pieces of the shared runner that need no processes."""
-import math
 
 import pytest
 import torch

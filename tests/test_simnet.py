@@ -10,6 +10,7 @@ from cocol_dist.quadratic import LeastSquares
 from cocol_dist.runner import run
 from cocol_dist.tasks.mnist import MNISTConvNet, MNISTTask
 from harness import run_group
+from synthetic import write_mnist_test_set
 from workers import least_squares_run, make_topology
 
 N, ROUNDS = 5, 8
@@ -78,14 +79,7 @@ def _mnist(rank, n, argv):
 
 @pytest.fixture()
 def mnist_dir(tmp_path):
-    import numpy as np
-    from cocol_dist.data import mnist as data
-    rng = np.random.default_rng(1)
-    labels = np.repeat(np.arange(10), 60).astype(np.uint8)
-    images = rng.integers(0, 255, size=(len(labels), 28, 28)).astype(np.uint8)
-    data.write_idx(tmp_path / "t10k-images-idx3-ubyte", images, compress=False)
-    data.write_idx(tmp_path / "t10k-labels-idx1-ubyte", labels, compress=False)
-    return str(tmp_path)
+    return write_mnist_test_set(tmp_path, per_class=60, seed=1)
 
 
 def test_mnist_sim_backend_logs_like_the_gloo_backend(mnist_dir, tmp_path):
@@ -124,3 +118,12 @@ def test_backend_flags_are_checked(mnist_dir, tmp_path, argv, text):
     errors = run_group(_mnist, 1, ["--rounds", "1", "--data-dir", mnist_dir, "--out", str(tmp_path / "x")] + argv,
                        timeout=60, expect_failure=True)
     assert errors[0][0] == "SystemExit" and text in errors[0][1]
+
+
+def test_stacked_model_and_sim_network_check_their_arguments():
+    with pytest.raises(ValueError, match="robots must be >= 1"):
+        cd.StackedModel(MNISTConvNet(), 0)
+    with pytest.raises(ValueError, match="without buffers"):
+        cd.StackedModel(torch.nn.BatchNorm1d(3), 2)
+    with pytest.raises(ValueError, match="at least one robot"):
+        cd.SimNetwork(0)

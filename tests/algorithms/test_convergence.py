@@ -5,7 +5,6 @@ Gradient tracking (DSGT, CoCoL, K-GT) and ADMM (DiNNO) must bring every rank to 
 the ring). DSGD with a constant step stops at a biased point: the gap it leaves is what tracking removes.
 """
 import pytest
-import torch
 
 from harness import run_group
 from workers import least_squares_run

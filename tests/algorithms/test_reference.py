@@ -1,6 +1,5 @@
 """A single-process, plain-tensor reference of each algorithm's equations (all N robots as rows of X)
 must reproduce the multi-process trajectory round by round (deterministic full gradients, float64)."""
-import numpy as np
 import pytest
 import torch
 

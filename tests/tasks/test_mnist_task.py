@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from cocol_dist.data import mnist as data
 from cocol_dist.network import HEADER_BYTES
 from cocol_dist.runner import run
 from cocol_dist.tasks.mnist import MNISTConvNet, MNISTTask
 from harness import run_group
+from synthetic import write_mnist_test_set
 
 
 def test_model_is_the_papers_cnn():
@@ -22,16 +22,7 @@ def test_model_is_the_papers_cnn():
 
 @pytest.fixture(scope="module")
 def synthetic_mnist(tmp_path_factory):
-    """An easy, MNIST-shaped test set: class k lights up row band k (learnable in a few rounds)."""
-    d = tmp_path_factory.mktemp("mnist")
-    rng = np.random.default_rng(0)
-    labels = np.repeat(np.arange(10), 120).astype(np.uint8)
-    images = rng.integers(0, 60, size=(len(labels), 28, 28)).astype(np.uint8)
-    for i, k in enumerate(labels):
-        images[i, 2 + 2 * k:4 + 2 * k, 4:24] = 255
-    data.write_idx(d / "t10k-images-idx3-ubyte", images, compress=False)
-    data.write_idx(d / "t10k-labels-idx1-ubyte", labels, compress=False)
-    return str(d)
+    return write_mnist_test_set(tmp_path_factory.mktemp("mnist"), per_class=120, learnable=True)
 
 
 def _robot(rank, n, argv):
