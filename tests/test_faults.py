@@ -156,15 +156,15 @@ def test_link_failure_flag_cuts_the_traffic_and_training_goes_on(mnist_dir, tmp_
     (["--link-failure", "1.5"], "link failure probability must be in [0, 1)"),
 ])
 def test_bad_run_flags_end_with_one_line(mnist_dir, tmp_path, extra, text):
-    argv = ["--backend", "sim", "--robots", "3", "--data-dir", mnist_dir, "--no-progress",
+    argv = ["--backend", "sim", "--robots", "3", "--split", "iid", "--data-dir", mnist_dir, "--no-progress",
             "--out", str(tmp_path / "x"), "--rounds", "2"] + extra
     with pytest.raises(SystemExit, match=text.replace("[", r"\[").replace(")", r"\)")):
         runner.run(MNISTTask(), argv)
 
 
 def test_an_existing_run_directory_is_never_overwritten(mnist_dir, tmp_path):
-    argv = ["--backend", "sim", "--robots", "3", "--data-dir", mnist_dir, "--no-progress", "--rounds", "2",
-            "--out", str(tmp_path / "x")]
+    argv = ["--backend", "sim", "--robots", "3", "--split", "iid", "--data-dir", mnist_dir, "--no-progress",
+            "--rounds", "2", "--out", str(tmp_path / "x")]
     runner.run(MNISTTask(), argv)
     before = open(tmp_path / "x" / "log.jsonl").read()
     with pytest.raises(SystemExit, match="already holds a run; choose another --out or pass --resume"):
@@ -185,7 +185,7 @@ def test_resume_without_a_common_checkpoint_is_named(mnist_dir, tmp_path):
 
 
 def test_non_finite_training_loss_stops_with_rank_and_round(mnist_dir, tmp_path):
-    argv = ["--backend", "sim", "--robots", "3", "--data-dir", mnist_dir, "--no-progress", "--rounds", "3",
-            "--out", str(tmp_path / "x"), "--lr", "1e30", "--inner", "sgd"]
+    argv = ["--backend", "sim", "--robots", "3", "--split", "iid", "--data-dir", mnist_dir, "--no-progress",
+            "--rounds", "3", "--out", str(tmp_path / "x"), "--lr", "1e30", "--inner", "sgd"]
     with pytest.raises(FloatingPointError, match=r"rank 0, round \d+: (training loss is|non-finite values)"):
         runner.run(MNISTTask(), argv)
