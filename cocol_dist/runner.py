@@ -450,7 +450,7 @@ class Session:
         self.opt.zero_grad()
         loss = self.robot.next_loss()
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"rank {self.rank}, round {self.round}: training loss is {float(loss)}")
+            raise FloatingPointError(f"rank {self.rank}, round {self.round}: training loss is {float(loss.detach())}")
         loss.backward()
         return loss
 
