@@ -303,7 +303,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         state = super().state_dict()
         state["decentralized"] = {
             "algorithm": self.algorithm_name, "rank": self.rank, "world_size": self.world_size,
-            "numel": self.numel, "round": self.round, "local_step": self.local_step, "steps": self.steps,
+            "numel": self.numel, "stacked": self.stacked, "round": self.round, "local_step": self.local_step,
+            "steps": self.steps,
             "gradient_evaluations": self.gradient_evaluations,
             "algorithm_state": self.algorithm.state_dict(),
             "options": {name: getattr(self.algorithm, name) for name in self.algorithm.options},  # informative
@@ -318,9 +319,9 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if extra is None:
             raise ValueError("not a DecentralizedOptimizer state_dict (no 'decentralized' entry)")
         expected = {"algorithm": self.algorithm_name, "rank": self.rank, "world_size": self.world_size,
-                    "numel": self.numel}
+                    "numel": self.numel, "stacked": self.stacked}
         for key, mine in expected.items():
-            if extra[key] != mine:
+            if extra.get(key, False) != mine:
                 raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra[key]!r}, this optimizer "
                                  f"has {key}={mine!r}")
         super().load_state_dict(state_dict)

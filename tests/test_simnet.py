@@ -127,3 +127,16 @@ def test_stacked_model_and_sim_network_check_their_arguments():
         cd.StackedModel(torch.nn.BatchNorm1d(3), 2)
     with pytest.raises(ValueError, match="at least one robot"):
         cd.SimNetwork(0)
+
+
+def test_a_simulated_teams_checkpoint_does_not_load_into_one_gloo_robot():
+    def worker(rank, n):
+        team = cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(n, 3))], topology=cd.topology.ring(n),
+                                         network=cd.SimNetwork(n))
+        robot = cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(3))], topology=cd.topology.ring(n))
+        try:
+            robot.load_state_dict(team.state_dict())
+        except ValueError as exc:
+            return str(exc)
+    msg = run_group(worker, 1)[0]
+    assert msg is not None and "saved with stacked=True" in msg
