@@ -69,7 +69,7 @@ class Task:
     def robot(self, cfg: dict, rank: int, n: int) -> Robot:
         raise NotImplementedError
 
-    def team(self, cfg: dict, n: int, vectorize: bool = True) -> Robot:
+    def team(self, cfg: dict, n: int, vectorize: bool = False) -> Robot:
         """All n robots in one process for the simulated network: a `StackedModel`, a loss that sums the
         robots' own losses, and an evaluate() returning one metrics dict per robot."""
         raise NotImplementedError(f"the {self.name} task has no simulated-network version")

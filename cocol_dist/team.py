@@ -1,9 +1,11 @@
 """N copies of one model in one process, for the simulated network.
 
 `StackedModel(template, robots)` holds every parameter of `template` stacked along dim 0 (robot i's
-copy is row i) and evaluates all robots at once with `torch.func.vmap` over `functional_call` — one
-batched convolution instead of N small ones. `vectorize=False` loops over robots instead (the way the
-paper's code runs), for comparison.
+copy is row i), so the optimizer sees one (N, d) tensor and the algorithm's math runs batched over the
+team. The models themselves run one robot after another through `functional_call` by default;
+`vectorize=True` evaluates all robots at once with `torch.func.vmap` instead. vmap pays where batched
+kernels do (MLPs, GPUs); for the small MNIST CNN on CPU it turns the convolutions into a slower grouped
+convolution (docs/results/runtime.md), hence the default.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ from torch.func import functional_call, vmap
 
 
 class StackedModel(nn.Module):
-    def __init__(self, template: nn.Module, robots: int, vectorize: bool = True):
+    def __init__(self, template: nn.Module, robots: int, vectorize: bool = False):
         super().__init__()
         if robots < 1:
             raise ValueError(f"robots must be >= 1, got {robots}")

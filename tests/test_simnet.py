@@ -59,7 +59,7 @@ def test_sim_and_gloo_backends_give_the_same_trajectories_and_bytes(kind):
 def test_stacked_model_vectorized_equals_loop_and_single_models():
     torch.manual_seed(0)
     template = MNISTConvNet()
-    fast, slow = cd.StackedModel(template, 3), cd.StackedModel(template, 3, vectorize=False)
+    fast, slow = cd.StackedModel(template, 3, vectorize=True), cd.StackedModel(template, 3)
     x = torch.randn(3, 5, 1, 28, 28)
     assert torch.allclose(fast(x), slow(x), atol=1e-5)
     assert torch.allclose(fast(x)[1], template(x[1]), atol=1e-5)

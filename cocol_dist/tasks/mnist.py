@@ -183,7 +183,7 @@ class MNISTTask(Task):
         return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=describe,
                      state=batches.state, load_state=batches.load_state)
 
-    def team(self, cfg, n, vectorize=True):
+    def team(self, cfg, n, vectorize=False):
         """All n robots in one process (simulated network): stacked model, stacked batches."""
         val_images, val_labels, shard, describe = self._data(cfg, 0, n)
         robots = [shard(i) for i in range(n)]
