@@ -65,6 +65,8 @@ def runner_cmd(mode, n, rounds, out):
 
 
 def measure(mode, n, rounds, env, tmp):
+    if mode != "gloo":  # one process: let torch use every core, as the N gloo processes together do
+        env = dict(env, OMP_NUM_THREADS=str(psutil.cpu_count()))
     if mode == "paper-loop":
         out, peak, total = run_measured([sys.executable, "benchmarks/paper_style_loop.py", "--robots", str(n),
                                          "--rounds", str(rounds)], env)
@@ -84,7 +86,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robots", type=int, nargs="+", default=[10, 20, 50])
     ap.add_argument("--rounds", type=int, default=30)
-    ap.add_argument("--modes", nargs="+", default=["gloo", "sim-loop", "sim-vmap", "paper-loop"])
+    ap.add_argument("--modes", nargs="+", default=["gloo", "sim-loop", "sim-vmap", "paper-loop"],
+                    choices=["gloo", "sim-loop", "sim-vmap", "paper-loop"])
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results", "runtime.md"))
     args = ap.parse_args()
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -109,7 +112,8 @@ def main():
     text = f"""# Runtime: N robots as processes, simulated, or looped
 
 Produced by `python benchmarks/runtime.py --robots {' '.join(map(str, args.robots))} --rounds {args.rounds}`
-on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}, one torch thread per process.
+on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}. Every mode gets the whole machine:
+one torch thread per gloo process, {psutil.cpu_count()} threads for the single-process modes.
 
 Work per round and robot: CoCoL with T = 2 local Adam steps and a fresh tracking gradient (3 minibatch
 gradients of 64 MNIST images, the paper code's count), ring graph, 2 float32 vectors of 28,440 entries to
