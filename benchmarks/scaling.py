@@ -119,6 +119,9 @@ def write_markdown(args):
                     f"{'%.2f' % (hit['bytes'] / 1e9) if hit else 'never'} | {hit['round'] if hit else 'never'} | "
                     f"{last['accuracy_mean']:.4f} (round {last['round']}) | "
                     f"{'%.2f' % paper if paper is not None else '–'} | {wall[(backend, n, alg)]:.0f} |")
+    missing = [f"{alg} at N = {n}" for n in args.robots for alg in args.algorithms
+               if not os.path.exists(os.path.join(args.runs, f"sim-n{n}-{alg}", "done"))]
+    not_run = f"\n\nNot run (yet): {', '.join(missing)}." if missing else ""
     graph_lines = "\n".join(
         f"| {n} | {g['algebraic_connectivity']:.4f} | {len(g['edges'])} | {2 * len(g['edges']) / n:.1f} |"
         for n, g in sorted(graphs.items()))
@@ -162,7 +165,7 @@ our bytes per entry) — only the ordering and the growth with N are.
 
 | N | algorithm | backend | GB to target | rounds | final mean accuracy | paper GB (95 %) | wall s |
 |---|---|---|---:|---:|---:|---:|---:|
-{chr(10).join(lines)}
+{chr(10).join(lines)}{not_run}
 
 ## CoCoL vs DiNNO
 
