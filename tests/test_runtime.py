@@ -3,10 +3,6 @@ import os
 import subprocess
 import sys
 
-import numpy as np
-import pytest
-
-from cocol_dist.data import mnist as data
 
 INIT = ("import cocol_dist as cd\n"
         "try:\n    cd.init({args})\nexcept Exception as e:\n    print(type(e).__name__, e)\n")
@@ -31,10 +27,3 @@ def test_non_positive_timeout_is_refused():
 def test_a_plain_python_run_is_a_team_of_one():
     out = _run("import cocol_dist as cd\ncd.init()\nprint('team', cd.rank(), cd.world_size())\ncd.shutdown()\n")
     assert "team 0 1" in out
-
-
-def test_mnist_labels_out_of_range_are_reported_with_the_file(tmp_path):
-    data.write_idx(tmp_path / "t10k-images-idx3-ubyte", np.zeros((3, 28, 28), np.uint8), compress=False)
-    data.write_idx(tmp_path / "t10k-labels-idx1-ubyte", np.array([1, 12, 3], np.uint8), compress=False)
-    with pytest.raises(data.MNISTError, match=r"t10k-labels-idx1-ubyte.*label 12 out of range 0\.\.9"):
-        data.load(tmp_path)

@@ -386,3 +386,10 @@ def test_real_offline_test_set():
     assert np.all(np.abs(val_c - counts / 6) < 1)
     x = mnist.normalize(d.val_images)
     assert x.shape == (1667, 1, 28, 28) and abs(float(x.mean())) < 0.1
+
+
+def test_mnist_labels_out_of_range_are_reported_with_the_file(tmp_path):
+    mnist.write_idx(tmp_path / "t10k-images-idx3-ubyte", np.zeros((3, 28, 28), np.uint8), compress=False)
+    mnist.write_idx(tmp_path / "t10k-labels-idx1-ubyte", np.array([1, 12, 3], np.uint8), compress=False)
+    with pytest.raises(mnist.MNISTError, match=r"t10k-labels-idx1-ubyte.*label 12 out of range 0\.\.9"):
+        mnist.load(tmp_path)
