@@ -70,7 +70,7 @@ def main():
     figures = os.path.join(args.out, "mnist")
     os.makedirs(figures, exist_ok=True)
     main_runs = [os.path.join(args.runs, n) for n in ALGORITHMS + ["centralized"]]
-    written = report.report(main_runs, figures, metrics=["accuracy", "loss"], thresholds=THRESHOLDS)
+    report.report(main_runs, figures, metrics=["accuracy", "loss"], thresholds=THRESHOLDS)
     modes = [os.path.join(args.runs, n) for n in ("cocol", "cocol-fresh")]
     report.plot_metric(modes, "accuracy", x="round", out_png=os.path.join(figures, "cocol_modes_vs_rounds.png"),
                        title="CoCoL: gradient reuse vs fresh gradient")
@@ -82,7 +82,7 @@ def main():
     rows = {os.path.basename(p): report.load_run(p).rows[-1] for p in main_runs + modes[1:]}
     config = json.load(open(os.path.join(args.runs, "cocol", "config.json")))
     findings = compare([os.path.join(args.runs, n) for n in ALGORITHMS + ["cocol-fresh"]])
-    write_markdown(args, jobs, timings, table, modes_table, rows, config, written, findings)
+    write_markdown(args, jobs, timings, table, modes_table, rows, config, findings)
 
 
 def compare(paths):
@@ -110,7 +110,7 @@ def compare(paths):
     return "\n".join(out)
 
 
-def write_markdown(args, jobs, timings, table, modes_table, rows, config, written, findings):
+def write_markdown(args, jobs, timings, table, modes_table, rows, config, findings):
     final = "\n".join(
         f"| {name} | {r['accuracy_mean']:.4f} | {r['accuracy_min']:.4f} | {r['loss_mean']:.4f} | "
         f"{r['bytes'] / 1e6:,.0f} | {r['gradient_evaluations']} | {r['consensus_error']:.3g} | "

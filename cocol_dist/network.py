@@ -110,6 +110,9 @@ class ByteCounter:
             self.header_received[purpose] += HEADER_BYTES
             self.received_from[purpose][peer] += nbytes + HEADER_BYTES
 
+    def bytes_sent_in_round(self, purpose: str, round: int) -> int:
+        return self.sent_in_round[purpose].get(round, 0)
+
     def summary(self, purpose: str = ALGORITHM) -> dict:
         return {
             "bytes_sent": self.payload_sent[purpose] + self.header_sent[purpose],

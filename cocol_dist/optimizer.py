@@ -280,7 +280,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                "gradients_per_round": self.algorithm.gradients_per_round()}
         out.update(self.counter.summary(ALGORITHM))
         last = self.round - 1
-        out["bytes_sent_last_round"] = self.counter.sent_in_round[ALGORITHM].get(last, 0)
+        out["bytes_sent_last_round"] = self.counter.bytes_sent_in_round(ALGORITHM, last)
         out["memory_rss_bytes"] = psutil.Process().memory_info().rss
         monitor = self.counter.summary(MONITOR)
         out["monitor"] = {k: monitor[k] for k in ("bytes_sent", "bytes_received", "messages_sent")}

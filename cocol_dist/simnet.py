@@ -31,15 +31,8 @@ class TeamCounter:
         out["bytes_sent_to"], out["bytes_received_from"] = {}, {}
         return out
 
-    @property
-    def sent_in_round(self):
-        total = {}
-        for c in self.robots:
-            for purpose, rounds in c.sent_in_round.items():
-                slot = total.setdefault(purpose, {})
-                for r, b in rounds.items():
-                    slot[r] = slot.get(r, 0) + b
-        return _Default(total)
+    def bytes_sent_in_round(self, purpose: str, round: int) -> int:
+        return sum(c.bytes_sent_in_round(purpose, round) for c in self.robots)
 
     def state_dict(self) -> dict:
         return {"robots": [c.state_dict() for c in self.robots]}
@@ -47,11 +40,6 @@ class TeamCounter:
     def load_state_dict(self, state: dict) -> None:
         for c, s in zip(self.robots, state["robots"]):
             c.load_state_dict(s)
-
-
-class _Default(dict):
-    def __getitem__(self, key):
-        return dict.get(self, key, {})
 
 
 @dataclass

@@ -54,6 +54,7 @@ def test_sim_and_gloo_backends_give_the_same_trajectories_and_bytes(kind):
         per_robot = [c.summary()["bytes_sent"] for c in opt.counter.robots]
         assert per_robot == [r[alg]["stats"]["bytes_sent"] for r in gloo], alg
         assert opt.stats()["bytes_sent"] == sum(per_robot)
+        assert opt.stats()["bytes_sent_last_round"] == sum(r[alg]["stats"]["bytes_sent_last_round"] for r in gloo)
 
 
 def test_stacked_model_vectorized_equals_loop_and_single_models():

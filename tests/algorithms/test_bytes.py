@@ -42,6 +42,8 @@ def test_counters_match_the_analytic_count(topology):
                     payload += deg * m * DIM * ITEM
                     expected += deg * (m * DIM * ITEM + HEADER_BYTES)
             s = r["stats"]
+            last = degrees[-1] * sum(m * DIM * ITEM + HEADER_BYTES for m in later)
+            assert s["bytes_sent_last_round"] == last, (alg, rank)
             assert s["bytes_sent"] == expected, (alg, rank)
             assert s["payload_bytes_sent"] == payload, (alg, rank)
             assert s["bytes_received"] == expected, (alg, rank)  # symmetric links
