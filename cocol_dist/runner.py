@@ -47,6 +47,15 @@ class Robot:
     save: Optional[Callable[[int], dict]] = None  # robot i's state_dict (a simulated team holds them all)
     state: Optional[Callable[[], dict]] = None      # data-order state for checkpoints (batch RNGs, positions)
     load_state: Optional[Callable[[dict], None]] = None
+    # Called with the round number before the round's first local step: streaming tasks move the robot
+    # and refresh its data window here, RL tasks collect a rollout. Tying it to rounds (not to batches
+    # drawn) gives every algorithm the same data at the same round.
+    begin_round: Optional[Callable[[int], None]] = None
+    # Extra fields for each log row (the same on every rank, e.g. environment steps, graph facts).
+    log_fields: Optional[Callable[[], Dict[str, object]]] = None
+    # Parameter groups for the optimizer (e.g. an actor and a critic with their own lr); default: all
+    # of model.parameters() in one group.
+    param_groups: Optional[List[dict]] = None
 
 
 class Task:
@@ -59,8 +68,15 @@ class Task:
     higher_is_better = True                  # direction of the primary metric (for --stop-at)
     sim_batching = "loop"                    # measured faster than vmap for small CNNs on CPU
 
+    topologies: tuple = ()                   # extra --topology choices this task builds itself
+
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         pass
+
+    def topology(self, cfg: dict, n: int):
+        """The graph or `round -> graph` schedule for a --topology in `topologies` (e.g. a disk graph
+        of the robots' positions that moves with them)."""
+        raise NotImplementedError(f"the {self.name} task defines no topology {cfg['topology']!r}")
 
     def algorithm_defaults(self, algorithm: str) -> dict:
         """Optimizer keyword arguments for `algorithm` (lr, lr_final, local_steps, mu, ...)."""
@@ -81,8 +97,9 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     g = p.add_argument_group("run (shared by all examples)")
     g.add_argument("--algorithm", default="cocol", choices=sorted(ALGORITHMS) + [CENTRALIZED],
                    help="decentralized algorithm, or 'centralized': one process trains on the pooled data")
-    g.add_argument("--topology", default=task.default_topology, choices=TOPOLOGIES,
-                   help="ring; complete; random = random geometric graph with algebraic connectivity 1 ± 0.01")
+    g.add_argument("--topology", default=task.default_topology, choices=TOPOLOGIES + tuple(task.topologies),
+                   help="ring; complete; random = random geometric graph with algebraic connectivity 1 ± 0.01"
+                        + "".join(f"; {name}: {text}" for name, text in getattr(task, "topology_help", {}).items()))
     g.add_argument("--rounds", type=int, default=task.default_rounds, help="communication rounds")
     g.add_argument("--eval-every", type=int, default=task.default_eval_every,
                    help="evaluate every this many rounds")
@@ -172,6 +189,10 @@ def make_topology(kind: str, n: int, seed: int):
 
 
 def describe_graph(graph) -> dict:
+    schedule = topo.as_schedule(graph)
+    if schedule.time_varying:  # the graph of each round follows from the schedule; describe the first
+        return {"time_varying": True, "schedule": repr(schedule), "round0": describe_graph(schedule(0))}
+    graph = schedule(0)
     return {"nodes": graph.number_of_nodes(), "edges": sorted([sorted(e) for e in graph.edges()]),
             "algebraic_connectivity": topo.algebraic_connectivity(graph)}
 
@@ -351,18 +372,24 @@ class Session:
         self.graph = None
         if self.centralized:
             from .optimizer import INNER_OPTIMIZERS
-            self.opt = INNER_OPTIMIZERS[opt_cfg.get("inner", "adam")](self.model.parameters(), lr=opt_cfg["lr"])
+            self.opt = INNER_OPTIMIZERS[opt_cfg.get("inner", "adam")](self._params(), lr=opt_cfg["lr"])
         else:
             try:
-                self.graph = make_topology(args.topology, self.n, args.seed)
+                self.graph = (self.task.topology(self.cfg, self.n) if args.topology in self.task.topologies
+                              else make_topology(args.topology, self.n, args.seed))
                 topology = self.graph if not args.link_failure else topo.unreliable(self.graph, args.link_failure,
                                                                                      args.seed)
             except topo.TopologyError as exc:
                 raise SystemExit(f"error: {exc}") from None
-            self.opt = DecentralizedOptimizer(self.model.parameters(), algorithm=args.algorithm, topology=topology,
+            self.opt = DecentralizedOptimizer(self._params(), algorithm=args.algorithm, topology=topology,
                                               network=SimNetwork(self.n) if self.simulated else None, **opt_cfg)
         self.schedule = torch.optim.lr_scheduler.LambdaLR(self.opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))
         self.cfg["optimizer"]["lr_final"] = lr_final
+
+    def _params(self):
+        if self.robot.param_groups is None:
+            return self.model.parameters()
+        return [dict(g) for g in self.robot.param_groups]
 
     def _describe(self):
         cfg, args = self.cfg, self.args
@@ -437,6 +464,8 @@ class Session:
                "monitor_bytes": sum(t[2] for t in traffic), "wall_time": time.perf_counter() - self.start,
                "communication_seconds": 0.0 if self.centralized else opt.stats()["communication_seconds"],
                "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
+        if self.robot.log_fields is not None:
+            row.update(self.robot.log_fields())
         row.update(summarize(rows))
         self.log.append(row)
         self.progress.show(row, task.metrics[0])
@@ -456,6 +485,8 @@ class Session:
 
     def train_round(self) -> None:
         """One communication round: the algorithm's local steps (one step for centralized)."""
+        if self.robot.begin_round is not None:
+            self.robot.begin_round(self.round)
         while True:
             self.opt.step(self.closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
             self.steps += 1
