@@ -56,6 +56,8 @@ class Robot:
     # Parameter groups for the optimizer (e.g. an actor and a critic with their own lr); default: all
     # of model.parameters() in one group.
     param_groups: Optional[List[dict]] = None
+    # Writes the task's inputs into the run directory (rank 0, once), e.g. a generated floor plan.
+    write_files: Optional[Callable[[str], None]] = None
 
 
 class Task:
@@ -72,6 +74,10 @@ class Task:
 
     def add_arguments(self, parser: argparse.ArgumentParser) -> None:
         pass
+
+    def configure(self, args: argparse.Namespace) -> None:
+        """Adjust or check the parsed flags before the run starts (e.g. derive --rounds from a task's
+        own budget flag); raise SystemExit with a clear message for combinations the task refuses."""
 
     def topology(self, cfg: dict, n: int):
         """The graph or `round -> graph` schedule for a --topology in `topologies` (e.g. a disk graph
@@ -318,6 +324,7 @@ class Session:
 
     def __init__(self, task: Task, args: argparse.Namespace):
         self.task, self.args = task, args
+        task.configure(args)
         if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0:
             raise SystemExit("error: --rounds and --eval-every must be >= 1, --checkpoint-every >= 0")
         self.opt_cfg = optimizer_config(task, args)
@@ -342,6 +349,8 @@ class Session:
         self.log = self.progress = None
         if self.rank == 0:
             self.log = RunLog(self.out_dir, self.cfg, resume_offset)
+            if self.robot.write_files is not None:
+                self.robot.write_files(self.out_dir)
             self.progress = Progress(args.rounds, enabled=not args.no_progress)
             self.progress.update(self.round)
             print(f"[{task.name}] {args.algorithm}, {self.n} robot(s), {self.cfg['parameters']} parameters; data: "

@@ -1,0 +1,379 @@
+"""Neural implicit mapping (paper §V-B, experiment-spec §4): robots drive closed loops through a
+building, scan it with a 2D lidar and learn one occupancy field f(x, y) → (0, 1) together, talking
+only to the robots within radio range.
+
+What each robot sees, round by round:
+- Its path is interpolated from waypoints and one lidar scan (20 beams × 25 points, labels {0, 1})
+  is taken at every interpolated pose, once, at start-up.
+- Motion is tied to rounds: at round k the robot stands at pose p(k) = (W − 1 + k·s) mod M (s =
+  --scans-per-round, M poses on its loop) and trains only on the latest W scans (--window), a sliding
+  window along its path. Every algorithm therefore sees the same data at the same round, however many
+  batches it draws per round (the paper's code moved robots per batch consumed, so DiNNO and K-GT
+  travelled five times faster than CoCoL; experiment-spec §4.4).
+- The graph of round k is the disk graph of the robots' positions at p(k) with radius --comm-radius
+  (a fraction of the map diagonal); every rank computes all robots' positions from the same files,
+  so all ranks agree on it without talking (the message header's graph hash checks that they do).
+  Rounds with a disconnected graph are allowed and counted in the log (`disconnected_rounds`).
+
+Metrics per robot: ssim and mse of its predicted occupancy grid against the ground truth (the
+paper's metric.py: the map at every `stride`-th pixel, skimage SSIM with the ground truth's data
+range), and val_loss: the mean BCE on scans from random free-space poses. The paper logs 25 × that
+mean (a sum over 25 batch means); divide its numbers by 25 to compare.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import List, Optional
+
+import networkx as nx
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .. import topology as topo
+from ..runner import CENTRALIZED, Robot, Task
+from ..team import StackedModel
+
+CENTRALIZED_ROBOTS = 7          # paths generated for the centralized reference (the paper's team)
+PAPER_LONG_SIDE = 2167          # pixels of the paper's plan's long side (experiment-spec §4.1)
+PAPER_COMM_RADIUS = 1500 / math.hypot(2167, 1608)  # the paper's 1500 px over its map diagonal ≈ 0.556
+MESH_COLUMNS = 271              # the paper's evaluation grid is 201 × 271 points (every 8th pixel)
+EVAL_CHUNK = 20_000             # points per forward pass in evaluation (bounds activation memory)
+
+
+class Sine(nn.Module):
+    """SIREN first layer sin(scale·(Wx + b)), with the reference code's init U(±√(6/out_features))."""
+
+    def __init__(self, inputs: int, outputs: int, scale: float):
+        super().__init__()
+        self.linear = nn.Linear(inputs, outputs)
+        self.scale = scale
+        bound = math.sqrt(6 / outputs)
+        nn.init.uniform_(self.linear.weight, -bound, bound)
+
+    def forward(self, x):
+        return torch.sin(self.scale * self.linear(x))
+
+
+class FourierNet(nn.Module):
+    """The paper's FourierNet([2, 256, 64, 64, 64, 1], scale 0.05): sine layer, ReLU, three ReLU
+    layers, sigmoid (25,601 parameters).
+
+    The reference feeds raw pixel coordinates of a 2167-pixel-wide plan, so the sine layer's
+    frequencies are tuned to that range. `input_scale` maps another plan's pixel coordinates to the
+    same range (1.0 for a plan of the paper's size), keeping the model's resolution per map the same."""
+
+    def __init__(self, widths=(2, 256, 64, 64, 64, 1), scale: float = 0.05, input_scale: float = 1.0):
+        super().__init__()
+        layers: List[nn.Module] = [Sine(widths[0], widths[1], scale), nn.ReLU()]
+        for a, b in zip(widths[1:-2], widths[2:-1]):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        layers += [nn.Linear(widths[-2], widths[-1]), nn.Sigmoid()]
+        self.net = nn.Sequential(*layers)
+        self.input_scale = input_scale
+
+    def forward(self, xy):
+        return self.net(xy * self.input_scale).squeeze(-1)
+
+
+class ScanStream:
+    """One robot's scans along its loop and the sliding window of the latest `window` of them.
+
+    `move_to(k)` puts the robot at pose p(k); `next()` draws `batch_size` labelled points uniformly
+    from the window (seeded; the generator state is checkpointed, the position follows from k)."""
+
+    def __init__(self, poses: np.ndarray, scans: torch.Tensor, window: int, scans_per_round: int,
+                 batch_size: int, seed: int):
+        self.poses, self.scans = poses, scans  # (M, 2) world positions, (M, points, 3) rows x, y, label
+        self.window, self.scans_per_round, self.batch_size = min(window, len(poses)), scans_per_round, batch_size
+        self.generator = torch.Generator().manual_seed(seed)
+        self.index = self.pose_index(0)
+
+    def pose_index(self, round: int) -> int:
+        return (self.window - 1 + round * self.scans_per_round) % len(self.poses)
+
+    def move_to(self, round: int) -> None:
+        self.index = self.pose_index(round)
+
+    def position(self, round: Optional[int] = None) -> np.ndarray:
+        return self.poses[self.index if round is None else self.pose_index(round)]
+
+    def next(self):
+        points = self.scans.shape[1]
+        draw = torch.randint(self.window * points, (self.batch_size,), generator=self.generator)
+        scan = (self.index - self.window + 1 + draw // points) % len(self.poses)  # the loop wraps around
+        rows = self.scans[scan, draw % points]
+        return rows[:, :2], rows[:, 2]
+
+    def state(self) -> dict:
+        return {"generator": self.generator.get_state()}
+
+    def load_state(self, state: dict) -> None:
+        self.generator.set_state(state["generator"])
+
+
+@dataclass
+class World:
+    """Everything every rank derives identically from the plan, the trajectories and the seed."""
+    occupancy: np.ndarray          # ground truth, 1 = occupied
+    poses: List[np.ndarray]        # per robot, (M_i, 2) interpolated world positions
+    lidar: object
+    mesh_xy: torch.Tensor          # (rows·cols, 2) evaluation grid, row-major
+    mesh_truth: np.ndarray         # (rows, cols) ground truth on the grid
+    val_xy: torch.Tensor
+    val_labels: torch.Tensor
+    radius: float                  # communication radius in world units
+    describe: dict
+
+
+def _stride(shape) -> int:
+    return max(1, round(max(shape) / MESH_COLUMNS))
+
+
+def predict_grid(model: nn.Module, world: World) -> np.ndarray:
+    """A robot's occupancy prediction on the evaluation grid, shaped like `world.mesh_truth`."""
+    with torch.no_grad():
+        out = torch.cat([model(world.mesh_xy[i:i + EVAL_CHUNK]) for i in range(0, len(world.mesh_xy), EVAL_CHUNK)])
+    return out.reshape(world.mesh_truth.shape).double().numpy()
+
+
+def map_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
+    """MSE and SSIM (scikit-image, data range of the ground truth) of a predicted grid, as metric.py."""
+    from skimage.metrics import structural_similarity
+    return {"mse": float(np.mean((pred - truth) ** 2)),
+            "ssim": float(structural_similarity(truth, pred, data_range=float(truth.max() - truth.min())))}
+
+
+class MappingTask(Task):
+    """Neural implicit mapping: robots scan a floor plan with a 2D lidar along their paths and learn one
+    occupancy field (paper §V-B). torchrun --nproc_per_node 7 examples/mapping.py --algorithm cocol;
+    without --floorplan a plan is generated, without --trajectories paths are generated on it."""
+    name = "mapping"
+    metrics = ("ssim", "mse", "val_loss")
+    default_rounds = 1000
+    default_eval_every = 50
+    default_topology = "disk"
+    topologies = ("disk",)
+    topology_help = {"disk": "the disk graph of the robots' current positions (--comm-radius), every round"}
+    sim_batching = "loop"
+
+    def add_arguments(self, g):
+        g.add_argument("--floorplan", default=None,
+                       help="occupancy PNG (0 = free, 255 = wall or outside); default: a generated plan")
+        g.add_argument("--plan-seed", type=int, default=0, help="seed of the generated plan and trajectories")
+        g.add_argument("--plan-size", type=int, nargs=2, default=(804, 1084), metavar=("ROWS", "COLS"),
+                       help="size of a generated plan in pixels (half the paper's plan per side)")
+        g.add_argument("--trajectories", default=None,
+                       help="directory of 1.npy … N.npy closed-loop waypoints (K×2, coordinates in [−1, 1]); "
+                            "default: generated for --scenario")
+        g.add_argument("--scenario", default="low", choices=["low", "high"],
+                       help="generated paths: low heterogeneity (paths overlap a lot) or high (own rooms)")
+        g.add_argument("--points-per-segment", type=int, default=30,
+                       help="interpolated poses (one scan each) between two waypoints (the paper's spline_res)")
+        g.add_argument("--window", type=int, default=400, help="a robot trains on its latest W scans")
+        g.add_argument("--scans-per-round", type=int, default=10,
+                       help="poses a robot advances along its path per round")
+        g.add_argument("--batch-size", type=int, default=2000,
+                       help="points per gradient (the paper: 12,500; smaller fits a 2-core machine)")
+        g.add_argument("--comm-radius", type=float, default=round(PAPER_COMM_RADIUS, 3),
+                       help="radio range as a fraction of the map diagonal (the paper: 1500 px of 2698)")
+        g.add_argument("--val-scans", type=int, default=100,
+                       help="validation scans from random free poses (the paper: 500)")
+
+    def algorithm_defaults(self, algorithm):
+        # experiment-spec §4.9. CoCoL: the paper's text says Adam, T = 5, μ = 1e-3; its code runs SGD,
+        # T = 1, μ = 1e-4. Both were measured (docs/results/mapping.md); the default is the better one.
+        decay = {"lr": 1e-3, "lr_final": 1e-4}
+        return {
+            "cocol": {**decay, "local_steps": 5, "mu": 1e-3, "inner": "adam"},
+            "dinno": {**decay, "local_steps": 5, "rho": 0.3, "rho_scaling": 1.0004, "inner": "adam"},
+            "dsgt": {"lr": 1e-3},
+            "kgt": {"lr": 5e-3, "local_steps": 5, "outer_lr": 1.0},
+            "dsgd": {"lr": 1e-3, "inner": "sgd"},
+            "allreduce": {**decay, "inner": "adam"},
+            CENTRALIZED: {**decay, "inner": "adam"},
+        }[algorithm]
+
+    # -- the world ----------------------------------------------------------------------------------
+    def world(self, cfg: dict, robots: int) -> World:
+        """Plan, paths, scans' simulator, evaluation grid and validation scans (identical on every rank)."""
+        from ..data import floorplan as fp, lidar as ld, trajectories as tr
+        try:
+            if cfg["floorplan"]:
+                plan = fp.load_floorplan(cfg["floorplan"])
+                source = os.path.abspath(cfg["floorplan"])
+            else:
+                plan = fp.generate_floorplan(seed=cfg["plan_seed"], size=tuple(cfg["plan_size"]))
+                source = f"generated plan (seed {cfg['plan_seed']}, {cfg['plan_size'][0]}×{cfg['plan_size'][1]})"
+            if cfg["trajectories"]:
+                waypoints = tr.load_waypoints(cfg["trajectories"], robots=robots)
+                paths = os.path.abspath(cfg["trajectories"])
+            else:
+                waypoints = tr.generate_trajectories(plan, robots=robots, scenario=cfg["scenario"],
+                                                     seed=cfg["plan_seed"])
+                paths = f"generated ({cfg['scenario']} heterogeneity, seed {cfg['plan_seed']})"
+        except (ValueError, OSError) as exc:
+            raise SystemExit(f"error: {exc}") from None
+        occupancy = plan.occupancy
+        lidar = ld.Lidar2D(occupancy)
+        poses = []
+        for i, w in enumerate(waypoints):
+            path = tr.interpolate(fp.normalized_to_world(w, occupancy.shape), cfg["points_per_segment"])
+            blocked = lidar.density(path[:, 0], path[:, 1]) >= 0.5
+            if blocked.any():
+                k = int(np.argmax(blocked))
+                raise SystemExit(f"error: robot {i}'s path enters a wall at pose {k} "
+                                 f"({path[k, 0]:.1f}, {path[k, 1]:.1f}); fix its waypoints ({i + 1}.npy)")
+            poses.append(path)
+        xs, ys = fp.grid_axes(occupancy.shape)
+        stride = _stride(occupancy.shape)
+        gx, gy = np.meshgrid(xs[::stride], ys[::stride])
+        mesh_xy = torch.tensor(np.stack([gx.ravel(), gy.ravel()], 1), dtype=torch.float32)
+        rng = np.random.default_rng(cfg["seed"] + 7919)  # the same validation scans on every rank
+        val = lidar.scan(ld.random_free_poses(occupancy, cfg["val_scans"], rng)).reshape(-1, 3)
+        diagonal = math.hypot(*occupancy.shape)
+        describe = {"source": f"{source}; paths: {paths}", "plan_shape": list(occupancy.shape),
+                    "free_fraction": float((occupancy < 0.5).mean()), "poses_per_robot": [len(p) for p in poses],
+                    "window": cfg["window"], "scans_per_round": cfg["scans_per_round"],
+                    "batch_size": cfg["batch_size"], "validation_points": int(len(val)),
+                    "grid": list(gx.shape), "grid_stride": stride,
+                    "comm_radius_px": cfg["comm_radius"] * diagonal}
+        self._plan, self._waypoints = plan, waypoints
+        return World(occupancy=occupancy, poses=poses, lidar=lidar, mesh_xy=mesh_xy,
+                     mesh_truth=occupancy[::stride, ::stride].astype(np.float64),
+                     val_xy=torch.tensor(val[:, :2], dtype=torch.float32),
+                     val_labels=torch.tensor(val[:, 2], dtype=torch.float32),
+                     radius=cfg["comm_radius"] * diagonal, describe=describe)
+
+    def _streams(self, cfg, world, robots: List[int]) -> List[ScanStream]:
+        out = []
+        for i in robots:
+            scans = torch.tensor(world.lidar.scan(world.poses[i]), dtype=torch.float32)
+            out.append(ScanStream(world.poses[i], scans, cfg["window"], cfg["scans_per_round"],
+                                  cfg["batch_size"], seed=cfg["seed"] * 1000 + i + 1))
+        return out
+
+    def _model(self, world):
+        return FourierNet(input_scale=PAPER_LONG_SIDE / max(world.occupancy.shape))
+
+    def _evaluate(self, model, world):
+        with torch.no_grad():
+            bce = sum(float(F.binary_cross_entropy(model(world.val_xy[i:i + EVAL_CHUNK]),
+                                                   world.val_labels[i:i + EVAL_CHUNK], reduction="sum"))
+                      for i in range(0, len(world.val_xy), EVAL_CHUNK))
+        return {**map_metrics(predict_grid(model, world), world.mesh_truth), "val_loss": bce / len(world.val_xy)}
+
+    def topology(self, cfg, n):
+        return self._disk
+
+    def _common(self, cfg, world, n, movers):
+        """Topology, outputs written by rank 0, and the per-round hook shared by robot() and team()."""
+        positions = _Positions(world.poses, cfg["window"], cfg["scans_per_round"])
+        self._disk = _DiskSchedule(positions, world.radius)
+        self._world = world
+        state = {"round": 0}
+
+        def begin_round(k):
+            state["round"] = k
+            for s in movers:
+                s.move_to(k)
+
+        def log_fields():
+            k = state["round"]
+            graph = self._disk(k)
+            return {"graph_edges": graph.number_of_edges(), "graph_connected": bool(nx.is_connected(graph)),
+                    "disconnected_rounds": self._disk.disconnected_before(k + 1)}
+        return begin_round, log_fields
+
+    def _write_world(self, out_dir: str) -> None:
+        """Save the plan (PNG) and the waypoints (1.npy … N.npy) beside the run, so any run can be
+        replayed and its maps drawn later (rank 0, once)."""
+        from ..data import floorplan as fp, trajectories as tr
+        fp.save_floorplan(self._plan.occupancy, os.path.join(out_dir, "floorplan.png"))
+        tr.save_waypoints(self._waypoints, os.path.join(out_dir, "trajectories"))
+
+    def robot(self, cfg, rank, n):
+        centralized = cfg["algorithm"] == CENTRALIZED
+        # centralized: one process learns from every robot's scans (all files in --trajectories)
+        world = self.world(cfg, None if centralized and cfg["trajectories"] else CENTRALIZED_ROBOTS
+                           if centralized else n)
+        streams = self._streams(cfg, world, range(len(world.poses)) if centralized else [rank])
+        model = self._model(world)
+        begin_round, log_fields = self._common(cfg, world, n, streams)
+
+        def next_loss():
+            # centralized: one batch from every robot's window per step, pooled (the paper's notebook)
+            xs, ys = zip(*(s.next() for s in streams))
+            return F.binary_cross_entropy(model(torch.cat(xs)), torch.cat(ys))
+
+        return Robot(model=model, next_loss=next_loss, evaluate=lambda: self._evaluate(model, world),
+                     describe=world.describe, begin_round=begin_round, write_files=self._write_world,
+                     log_fields=None if centralized else log_fields,
+                     state=lambda: [s.state() for s in streams],
+                     load_state=lambda states: [s.load_state(x) for s, x in zip(streams, states)])
+
+    def team(self, cfg, n, vectorize=False):
+        world = self.world(cfg, n)
+        streams = self._streams(cfg, world, range(n))
+        template = self._model(world)
+        model = StackedModel(template, n, vectorize=vectorize)
+        begin_round, log_fields = self._common(cfg, world, n, streams)
+
+        def next_loss():
+            xs, ys = zip(*(s.next() for s in streams))
+            out = model(torch.stack(xs))  # (robots, batch)
+            return sum(F.binary_cross_entropy(out[i], y) for i, y in enumerate(ys))
+
+        def evaluate():
+            rows = []
+            for i in range(n):
+                template.load_state_dict(model.robot_state_dict(i))
+                rows.append(self._evaluate(template, world))
+            return rows
+
+        return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=world.describe,
+                     save=lambda i: model.robot_state_dict(i), begin_round=begin_round, log_fields=log_fields,
+                     write_files=self._write_world,
+                     state=lambda: [s.state() for s in streams],
+                     load_state=lambda states: [s.load_state(x) for s, x in zip(streams, states)])
+
+
+class _Positions:
+    """Every robot's position at any round, from the interpolated paths alone (no communication)."""
+
+    def __init__(self, poses, window: int, scans_per_round: int):
+        self.poses, self.window, self.step = poses, window, scans_per_round
+
+    def __call__(self, round: int) -> np.ndarray:
+        return np.stack([p[(min(self.window, len(p)) - 1 + round * self.step) % len(p)] for p in self.poses])
+
+
+class _DiskSchedule(topo.TimeVarying):
+    """Round k's graph: the disk graph of the robots' positions at round k."""
+
+    def __init__(self, positions: _Positions, radius: float):
+        super().__init__(lambda k: topo.disk(positions(k), radius))
+        self.positions, self.radius = positions, radius
+        self._cache: dict = {}
+        self._disconnected = [0]  # _disconnected[k] = disconnected graphs among rounds 0..k-1
+
+    def __call__(self, round: int):
+        graph = self._cache.get(round)
+        if graph is None:
+            graph = super().__call__(round)
+            if len(self._cache) > 8:
+                self._cache.clear()
+            self._cache[round] = graph
+        return graph
+
+    def disconnected_before(self, round: int) -> int:
+        while len(self._disconnected) <= round:
+            k = len(self._disconnected) - 1
+            self._disconnected.append(self._disconnected[-1] + (not nx.is_connected(self(k))))
+        return self._disconnected[round]
+
+    def __repr__(self) -> str:
+        return f"disk graph of the robots' positions each round (radius {self.radius:.1f} px)"
