@@ -25,6 +25,7 @@ HEADER_FIELDS = ("magic", "channel", "round", "sender", "graph_hash", "numel", "
 HEADER_BYTES = 8 * len(HEADER_FIELDS)
 ALGORITHM = "algorithm"  # traffic the learning algorithm needs
 MONITOR = "monitor"      # evaluation / logging traffic, kept out of bandwidth figures
+ENVIRONMENT = "environment"  # a shared simulated world's traffic (e.g. robots' actions), not learning
 _DTYPE_CODES = {torch.float32: 1, torch.float64: 2, torch.float16: 3, torch.bfloat16: 4}
 _CODE_DTYPES = {v: k for k, v in _DTYPE_CODES.items()}
 
