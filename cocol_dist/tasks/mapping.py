@@ -377,3 +377,80 @@ class _DiskSchedule(topo.TimeVarying):
 
     def __repr__(self) -> str:
         return f"disk graph of the robots' positions each round (radius {self.radius:.1f} px)"
+
+
+# -- pictures (the paper's Figs. 4-5) -------------------------------------------------------------
+
+def load_run_world(run_dir: str):
+    """(config, World) of a finished run, rebuilt from the plan and waypoints it saved."""
+    import json
+    with open(os.path.join(run_dir, "config.json")) as f:
+        cfg = json.load(f)
+    cfg = {**cfg, "floorplan": os.path.join(run_dir, "floorplan.png"),
+           "trajectories": os.path.join(run_dir, "trajectories"), "val_scans": 1}
+    task = MappingTask()
+    robots = len([f for f in os.listdir(cfg["trajectories"]) if f.endswith(".npy")])
+    return cfg, task.world(cfg, robots), task
+
+
+def robot_map(run_dir: str, robot: int = 0) -> np.ndarray:
+    """Robot `robot`'s final predicted occupancy grid of a run (models/robot<i>.pt)."""
+    cfg, world, task = load_run_world(run_dir)
+    model = task._model(world)
+    path = os.path.join(run_dir, "models", f"robot{robot}.pt")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} is missing: did the run finish (robots: {cfg.get('robots')})?")
+    model.load_state_dict(torch.load(path, weights_only=True))
+    return predict_grid(model, world)
+
+
+def _extent(shape):
+    from ..data import floorplan as fp
+    xs, ys = fp.grid_axes(shape)
+    return (xs[0], xs[-1], ys[-1], ys[0])  # image row 0 at the top, as the PNG
+
+
+def draw_world(run_dir: str, out_png: str) -> str:
+    """The ground-truth plan with every robot's path (and its start) drawn on it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    _, world, _ = load_run_world(run_dir)
+    fig = Figure(figsize=(7, 7 * world.occupancy.shape[0] / world.occupancy.shape[1] + 0.6))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    ax.imshow(world.occupancy, cmap="gray_r", extent=_extent(world.occupancy.shape), vmin=0, vmax=1)
+    for i, path in enumerate(world.poses):
+        ax.plot(path[:, 0], path[:, 1], linewidth=1.4, color=f"C{i % 10}", label=f"robot {i}")
+        ax.plot(*path[0], marker="o", color=f"C{i % 10}")
+    ax.set_title("ground truth and the robots' paths")
+    ax.legend(loc="upper right", fontsize="x-small", ncol=2)
+    ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    return out_png
+
+
+def draw_maps(run_dirs: List[str], out_png: str, robot: int = 0, labels: Optional[List[str]] = None) -> str:
+    """Ground truth beside robot `robot`'s reconstruction in each run (the paper's Fig. 5), with SSIM."""
+    import json
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    _, world, _ = load_run_world(run_dirs[0])
+    panels = [("ground truth", world.mesh_truth)]
+    for k, run in enumerate(run_dirs):
+        with open(os.path.join(run, "config.json")) as f:
+            label = labels[k] if labels else json.load(f).get("label") or os.path.basename(run)
+        central = not os.path.exists(os.path.join(run, "models", f"robot{robot}.pt"))
+        grid = robot_map(run, 0 if central else robot)
+        panels.append((f"{label}\nSSIM {map_metrics(grid, world.mesh_truth)['ssim']:.3f}", grid))
+    rows, cols = world.mesh_truth.shape
+    fig = Figure(figsize=(2.6 * len(panels), 2.6 * rows / cols + 0.7))
+    FigureCanvasAgg(fig)
+    for k, (title, grid) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        ax.imshow(grid, cmap="gray_r", vmin=0, vmax=1, interpolation="nearest")
+        ax.set_title(title, fontsize="small")
+        ax.set_axis_off()
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+    return out_png
