@@ -184,8 +184,12 @@ def _parse_thresholds(ctx, param, value):
               help="Thresholds of the first metric [default: 0.9,0.93,0.95 for accuracy, else quartiles].")
 @click.option("--higher-is-better/--lower-is-better", default=None,
               help="Direction of the first metric [default: lower for names with loss/mse/error].")
-def report(run_dirs, out_dir, metrics, thresholds, higher_is_better):
-    """Plot metrics vs rounds and vs bandwidth for RUN_DIRs and tabulate rounds/MB to reach thresholds."""
+@click.option("--band", type=click.Choice(["auto", "seeds", "robots"]), default="auto", show_default=True,
+              help="Band drawn around each line: min..max over seeds (runs differing only by seed become one "
+                   "line and one table row), over robots (every run on its own), or auto: seeds for groups of "
+                   "several runs, robots for single runs.")
+def report(run_dirs, out_dir, metrics, thresholds, higher_is_better, band):
+    """Plot metrics vs rounds, bandwidth (and env steps) for RUN_DIRs and tabulate rounds/MB to reach thresholds."""
     import warnings
 
     from . import report as rep
@@ -194,7 +198,7 @@ def report(run_dirs, out_dir, metrics, thresholds, higher_is_better):
         warnings.simplefilter("always", rep.ReportWarning)
         try:
             written = rep.report(run_dirs, out_dir, metrics=list(metrics) or None, thresholds=thresholds,
-                                 higher_is_better=higher_is_better)
+                                 higher_is_better=higher_is_better, band=band)
         except rep.ReportError as e:
             raise click.ClickException(str(e)) from None
     for w in caught:

@@ -1,6 +1,8 @@
 """cocol_dist.report: loading runs, threshold tables, plots, report() and `cocol-dist report`, on synthetic runs."""
 import json
 
+import numpy as np
+
 import pytest
 from click.testing import CliRunner
 
@@ -199,3 +201,110 @@ def test_cli_errors(runs, tmp_path, args, fragment):
     assert result.exit_code != 0
     assert "Traceback" not in result.output and fragment in result.output, result.output
     assert result.output.strip().splitlines()[-1].startswith("Error:")
+
+
+# ---------------------------------------------------------------------------------------------------- seeds
+
+def seed_config(seed, **extra):
+    return {"label": "CoCoL", "algorithm": "cocol", "task": "mnist", "robots": 5, "seed": seed,
+            "out": f"runs/s{seed}", "graph": {"edges": [[0, seed + 1]]}, **extra}
+
+
+# three seeds logged every 10 rounds; means 0.5 at round 0, then per seed: reach 0.9 at round 20 / 30 / never
+SEED_ACC = {0: [0.50, 0.85, 0.91, 0.94], 1: [0.50, 0.80, 0.88, 0.92], 2: [0.50, 0.70, 0.80, 0.86]}
+
+
+@pytest.fixture
+def seeds(tmp_path):
+    return [write_run(tmp_path / f"s{sd}", seed_config(sd),
+                      [row(10 * k, 1_000_000 * (sd + 2) * k, acc) for k, acc in enumerate(SEED_ACC[sd])])
+            for sd in SEED_ACC]
+
+
+def test_group_runs(seeds, runs, tmp_path):
+    loaded = [rep.load_run(d) for d in seeds + runs[1:]]
+    groups = rep.group_runs(loaded)
+    assert [(label, [r.path.name for r in members]) for label, members in groups] == [
+        ("CoCoL", ["s0", "s1", "s2"]), ("dsgd (5 robots)", ["dsgd"]), ("centralized", ["central"])]
+    # same label, another learning rate: its own group, labels tell them apart; a repeated seed is not a group
+    lr = write_run(tmp_path / "lr", seed_config(0, lr=0.1), [row(0, 0, 0.5)])
+    lr2 = write_run(tmp_path / "lr2", seed_config(1, lr=0.1), [row(0, 0, 0.5)])
+    again = write_run(tmp_path / "again", seed_config(0, lr=0.2), [row(0, 0, 0.5)])
+    again2 = write_run(tmp_path / "again2", seed_config(0, lr=0.2), [row(0, 0, 0.5)])
+    labels = [label for label, _ in rep.group_runs(seeds + [lr, lr2, again, again2])]
+    assert labels == ["CoCoL [lr=unset]", "CoCoL [lr=0.1]", "CoCoL [again]", "CoCoL [again2]"]
+
+
+def test_group_series_same_cadence(seeds):
+    xs, mean, lo, hi = rep.group_series(seeds, "accuracy", "round")
+    acc = np.array(list(SEED_ACC.values()))
+    assert xs.tolist() == [0, 10, 20, 30]
+    assert mean == pytest.approx(acc.mean(0)) and lo.tolist() == acc.min(0).tolist()
+    assert hi.tolist() == acc.max(0).tolist()  # over seeds, not over robots (robots spread +-0.05)
+    assert_png(rep.plot_metric(seeds, "accuracy", "round", seeds[0].parent / "g.png"))
+    lines = rep._lines([rep.load_run(d) for d in seeds], "accuracy", "round", "auto")
+    assert [(ln["label"], ln["kind"]) for ln in lines] == [("CoCoL (3 seeds)", "seeds")]
+    lines = rep._lines([rep.load_run(d) for d in seeds], "accuracy", "round", "robots")
+    assert [ln["label"] for ln in lines] == ["CoCoL [s0]", "CoCoL [s1]", "CoCoL [s2]"]
+    with pytest.raises(rep.ReportError, match="band must be one of"):
+        rep.plot_metric(seeds, "accuracy", "round", seeds[0].parent / "x.png", band="runs")
+
+
+def test_group_series_interpolates(seeds, tmp_path):
+    # against bytes the seeds differ (2, 3, 4 MB per 10 rounds): common grid over [0, 6 MB], linear interpolation
+    xs, mean, lo, hi = rep.group_series(seeds, "accuracy", "bytes")
+    assert xs.tolist() == [0, 2e6, 3e6, 4e6, 6e6]
+    at_2mb = [0.85, 0.5 + (0.80 - 0.5) * 2 / 3, 0.5 + (0.70 - 0.5) * 2 / 4]
+    at_6mb = [0.94, 0.88, 0.70 + (0.80 - 0.70) * (6 - 4) / 4]  # s2: 6 MB lies between 4 MB (0.70) and 8 (0.80)
+    assert mean[1] == pytest.approx(np.mean(at_2mb)) and lo[1] == pytest.approx(min(at_2mb))
+    assert mean[-1] == pytest.approx(np.mean(at_6mb)) and hi[-1] == pytest.approx(max(at_6mb))
+    # a seed stopped early: vs rounds the curve ends where every seed still has values
+    short = write_run(tmp_path / "s3", seed_config(3), [row(0, 0, 0.4), row(10, 1, 0.6)])
+    xs, mean, lo, hi = rep.group_series(seeds + [short], "accuracy", "round")
+    assert xs.tolist() == [0, 10] and mean[1] == pytest.approx((0.85 + 0.80 + 0.70 + 0.6) / 4) and lo[0] == 0.4
+
+
+def test_group_threshold_table(seeds, runs):
+    loaded = [rep.load_run(d) for d in seeds] + [rep.load_run(runs[1])]
+    table = rep.threshold_table(loaded, "accuracy", [0.8, 0.9])
+    group, dsgd = table
+    assert group["run"] == "CoCoL" and group["seeds"] == 3 and dsgd["seeds"] == 1
+    assert group["final_mean"] == pytest.approx((0.94 + 0.92 + 0.86) / 3)
+    # seed means by round: 0.5, 0.7833, 0.8633, 0.9067: >= 0.8 at round 20, >= 0.9 at round 30
+    assert [(c["round"], c["seeds_reached"]) for c in group["thresholds"]] == [(20, 3), (30, 2)]
+    md = rep.markdown_table(loaded, "accuracy", [0.8, 0.9]).splitlines()
+    assert md[0] == "| run | final mean accuracy | rounds to ≥0.8 | MB to ≥0.8 | seeds ≥0.8 | rounds to ≥0.9 " \
+                    "| MB to ≥0.9 | seeds ≥0.9 |"
+    # vs bytes the seeds share [0, 6 MB]: the seed mean reaches 0.8 at 4 MB but 0.9 only beyond 6 MB
+    assert md[2] == "| CoCoL | 0.9067 | 20 | 4 | 3/3 | 30 | n/a | 2/3 |"
+    assert md[3] == "| dsgd (5 robots) | 0.93 | 10 | 5 | 1/1 | 30 | 15 | 1/1 |"
+    per_run = rep.threshold_table(loaded, "accuracy", [0.9], band="robots")
+    assert [(r["run"], r["thresholds"][0]["round"]) for r in per_run] == [
+        ("CoCoL [s0]", 20), ("CoCoL [s1]", 30), ("CoCoL [s2]", None), ("dsgd (5 robots)", 30)]
+
+
+def test_env_steps_report(tmp_path):
+    rl = [dict(row(10 * k, 1000 * k, acc), env_steps=500 * k) for k, acc in enumerate([0.5, 0.8, 0.92])]
+    run = write_run(tmp_path / "rl", {"label": "ppo", "task": "rl", "robots": 5}, rl)
+    written = rep.report([run], tmp_path / "out", metrics=["accuracy"], thresholds=[0.9])
+    assert set(written) == {"accuracy_vs_rounds", "accuracy_vs_bytes", "accuracy_vs_env_steps", "thresholds",
+                            "summary"}
+    assert_png(written["accuracy_vs_env_steps"])
+    md = written["thresholds"].read_text()
+    assert "| run | final mean accuracy | rounds to ≥0.9 | MB to ≥0.9 | env steps to ≥0.9 |" in md
+    assert "| ppo | 0.92 | 20 | 0.002 | 1000 |" in md
+    assert "](accuracy_vs_env_steps.png)" in written["summary"].read_text()
+    assert rep.X_AXES["env_steps"] == "environment steps"
+
+
+def test_cli_band(seeds, tmp_path):
+    result = invoke("report", *seeds, "--out", tmp_path / "auto", "-m", "accuracy", "--thresholds", "0.9")
+    assert result.exit_code == 0, result.output
+    assert "| CoCoL | 0.9067 | 30 |" in result.output and "| 2/3 |" in result.output
+    result = invoke("report", *seeds, "--out", tmp_path / "robots", "-m", "accuracy", "--thresholds", "0.9",
+                    "--band", "robots")
+    assert result.exit_code == 0, result.output
+    for line in ("| CoCoL [s0] | 0.94 | 20 |", "| CoCoL [s1] | 0.92 | 30 |", "| CoCoL [s2] | 0.86 | never |"):
+        assert line in result.output
+    assert "seeds ≥" not in result.output
+    assert invoke("report", *seeds, "--out", tmp_path / "x", "--band", "runs").exit_code != 0
