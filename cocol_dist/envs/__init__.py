@@ -1,0 +1,1 @@
+"""Environments for the paper's experiments (predator-prey on mpe2's simple_tag)."""
