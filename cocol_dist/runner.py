@@ -114,6 +114,10 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
                    help="gloo: one process per robot (start with torchrun); sim: all --robots in this process")
     g.add_argument("--sim-batching", default=task.sim_batching, choices=["loop", "vmap"],
                    help="sim: evaluate the robots' models one after another, or batched with torch.func.vmap")
+    g.add_argument("--threads", type=int, default=None,
+                   help="torch threads of this process (default: 1 per gloo robot, as robots share the machine; "
+                        "torch's default for --backend sim). Pass 1 when other jobs share the cores: busy cores "
+                        "make multi-threaded kernels of small models many times slower")
     g.add_argument("--robots", type=int, default=None,
                    help="team size for --backend sim (with gloo the team is torchrun's world size)")
     g.add_argument("--data-dir", default=None, help="directory with the task's data files")
@@ -235,7 +239,7 @@ class RunLog:
 
 
 # Flags that may change between a run and its resumption; any other difference is refused.
-_RESUMABLE_FLAGS = {"out", "resume", "label", "no_progress", "eval_every", "stop_at", "checkpoint_every",
+_RESUMABLE_FLAGS = {"out", "resume", "label", "no_progress", "threads", "eval_every", "stop_at", "checkpoint_every",
                     "timeout", "data_dir", "download", "no_download"}
 
 
@@ -325,8 +329,8 @@ class Session:
     def __init__(self, task: Task, args: argparse.Namespace):
         self.task, self.args = task, args
         task.configure(args)
-        if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0:
-            raise SystemExit("error: --rounds and --eval-every must be >= 1, --checkpoint-every >= 0")
+        if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0 or (args.threads or 1) < 1:
+            raise SystemExit("error: --rounds, --eval-every and --threads must be >= 1, --checkpoint-every >= 0")
         self.opt_cfg = optimizer_config(task, args)
         self.centralized = args.algorithm == CENTRALIZED
         self.simulated = args.backend != "gloo"
@@ -366,8 +370,10 @@ class Session:
             if not args.robots or args.robots < 1:
                 raise SystemExit("error: --backend sim needs --robots N (N >= 1)")
             self.rank, self.n = 0, args.robots
+            if args.threads:
+                torch.set_num_threads(args.threads)
             return
-        runtime.init(timeout=args.timeout)
+        runtime.init(timeout=args.timeout, threads=args.threads or 1)
         self.rank, self.n = runtime.rank(), runtime.world_size()
         if args.robots is not None and args.robots != self.n:
             raise SystemExit(f"error: --robots {args.robots} but torchrun started {self.n} processes")

@@ -164,13 +164,15 @@ class MappingTask(Task):
         g.add_argument("--floorplan", default=None,
                        help="occupancy PNG (0 = free, 255 = wall or outside); default: a generated plan")
         g.add_argument("--plan-seed", type=int, default=0, help="seed of the generated plan and trajectories")
-        g.add_argument("--plan-size", type=int, nargs=2, default=(804, 1084), metavar=("ROWS", "COLS"),
-                       help="size of a generated plan in pixels (half the paper's plan per side)")
+        g.add_argument("--plan-size", type=int, nargs=2, default=(400, 540), metavar=("ROWS", "COLS"),
+                       help="size of a generated plan in pixels (the paper's aspect ratio, a quarter of its side)")
         g.add_argument("--trajectories", default=None,
                        help="directory of 1.npy … N.npy closed-loop waypoints (K×2, coordinates in [−1, 1]); "
                             "default: generated for --scenario")
         g.add_argument("--scenario", default="low", choices=["low", "high"],
                        help="generated paths: low heterogeneity (paths overlap a lot) or high (own rooms)")
+        g.add_argument("--scans-per-robot", type=int, default=2430,
+                       help="generated paths: about this many poses (one scan each) per robot (the paper: 2430)")
         g.add_argument("--points-per-segment", type=int, default=30,
                        help="interpolated poses (one scan each) between two waypoints (the paper's spline_res)")
         g.add_argument("--window", type=int, default=400, help="a robot trains on its latest W scans")
@@ -213,16 +215,18 @@ class MappingTask(Task):
                 paths = os.path.abspath(cfg["trajectories"])
             else:
                 waypoints = tr.generate_trajectories(plan, robots=robots, scenario=cfg["scenario"],
-                                                     seed=cfg["plan_seed"])
+                                                     seed=cfg["plan_seed"], scans_per_robot=cfg["scans_per_robot"],
+                                                     points_per_segment=cfg["points_per_segment"])
                 paths = f"generated ({cfg['scenario']} heterogeneity, seed {cfg['plan_seed']})"
         except (ValueError, OSError) as exc:
             raise SystemExit(f"error: {exc}") from None
         occupancy = plan.occupancy
-        lidar = ld.Lidar2D(occupancy)
+        density = fp.density_function(occupancy)
+        lidar = ld.Lidar2D(density)
         poses = []
         for i, w in enumerate(waypoints):
             path = tr.interpolate(fp.normalized_to_world(w, occupancy.shape), cfg["points_per_segment"])
-            blocked = lidar.density(path[:, 0], path[:, 1]) >= 0.5
+            blocked = density(path[:, 0], path[:, 1]) >= 0.5
             if blocked.any():
                 k = int(np.argmax(blocked))
                 raise SystemExit(f"error: robot {i}'s path enters a wall at pose {k} "
