@@ -205,7 +205,7 @@ class MappingTask(Task):
         from ..data import floorplan as fp, lidar as ld, trajectories as tr
         try:
             if cfg["floorplan"]:
-                plan = fp.load_floorplan(cfg["floorplan"])
+                plan = fp.FloorPlan(fp.load_floorplan(cfg["floorplan"]))
                 source = os.path.abspath(cfg["floorplan"])
             else:
                 plan = fp.generate_floorplan(seed=cfg["plan_seed"], size=tuple(cfg["plan_size"]))

@@ -1,0 +1,103 @@
+"""The mapping example: model, streaming window, the moving disk graph, and short real runs."""
+import json
+import os
+
+import networkx as nx
+import numpy as np
+import pytest
+import torch
+
+from cocol_dist import topology as topo
+from cocol_dist.data import floorplan as fp, trajectories as tr
+from cocol_dist.network import HEADER_BYTES
+from cocol_dist.runner import run
+from cocol_dist.tasks.mapping import FourierNet, MappingTask, ScanStream, _DiskSchedule, _Positions, draw_maps
+from harness import run_group
+
+SMALL = ["--scans-per-robot", "240", "--window", "40", "--scans-per-round", "5", "--batch-size", "256",
+         "--val-scans", "4", "--no-progress", "--threads", "1"]
+
+
+def test_fourier_net_is_the_papers():
+    model = FourierNet()
+    assert sum(p.numel() for p in model.parameters()) == 25601
+    out = model(torch.randn(10, 2) * 500)
+    assert out.shape == (10,) and bool(((out > 0) & (out < 1)).all())
+
+
+def test_window_holds_the_latest_scans_and_moves_with_rounds():
+    poses = np.stack([np.arange(50.0), np.zeros(50)], 1)
+    scans = torch.zeros(50, 4, 3)
+    scans[:, :, 2] = torch.arange(50.0)[:, None]  # the "label" column names the scan, to see where points come from
+    stream = ScanStream(poses, scans, window=10, scans_per_round=3, batch_size=4000, seed=0)
+    for k, latest in ((0, 9), (1, 12), (15, 54 % 50)):
+        stream.move_to(k)
+        assert stream.index == latest and stream.position()[0] == latest
+        _, source = stream.next()
+        expected = {(latest - j) % 50 for j in range(10)}  # the loop wraps around
+        assert set(source.long().tolist()) == expected
+
+
+def test_disk_schedule_follows_the_positions_and_counts_disconnected_rounds():
+    far = np.stack([np.linspace(0, 100, 10), np.zeros(10)], 1)
+    near = np.zeros((10, 2))
+    positions = _Positions([near, far], window=1, scans_per_round=1)
+    schedule = _DiskSchedule(positions, radius=25.0)
+    assert schedule.time_varying
+    for k in range(10):
+        assert nx.utils.graphs_equal(schedule(k), topo.disk(positions(k), 25.0))
+    connected = [nx.is_connected(schedule(k)) for k in range(10)]
+    assert connected[:3] == [True, True, True] and not any(connected[3:])
+    assert schedule.disconnected_before(10) == 7 and schedule.disconnected_before(3) == 0
+
+
+def _robot(rank, n, argv):
+    return run(MappingTask(), argv)
+
+
+def test_seven_robots_map_together_over_gloo(tmp_path):
+    out = tmp_path / "run"
+    argv = ["--algorithm", "cocol", "--rounds", "6", "--eval-every", "3", "--out", str(out)] + SMALL
+    run_group(_robot, 7, argv, timeout=240, comm_timeout=60)
+    rows = [json.loads(line) for line in open(out / "log.jsonl")]
+    assert [r["round"] for r in rows] == [0, 3, 6]
+    for key in ("ssim_mean", "mse_mean", "val_loss_mean", "consensus_error", "graph_edges", "graph_connected",
+                "disconnected_rounds", "bytes"):
+        assert key in rows[-1], key
+    assert len(rows[-1]["robots"]["ssim"]) == 7
+    assert rows[-1]["val_loss_mean"] < rows[0]["val_loss_mean"]
+    # bytes follow the moving graph: Σ over rounds of 2·edges messages of 2 vectors (θ̂, y) of 25,601 floats
+    config = json.load(open(out / "config.json"))
+    task = MappingTask()
+    world = task.world({**config, "floorplan": str(out / "floorplan.png"), "trajectories": str(out / "trajectories")}, 7)
+    schedule = _DiskSchedule(_Positions(world.poses, 40, 5), world.radius)
+    per_message = 2 * 25601 * 4 + HEADER_BYTES
+    assert rows[-1]["bytes"] == sum(2 * schedule(k).number_of_edges() * per_message for k in range(6))
+    assert config["graph"]["time_varying"] and (out / "floorplan.png").exists()
+    assert sorted(os.listdir(out / "trajectories")) == [f"{i}.npy" for i in range(1, 8)]
+    assert sorted(os.listdir(out / "models")) == [f"robot{i}.pt" for i in range(7)]
+    picture = draw_maps([str(out)], str(tmp_path / "maps.png"), robot=3)
+    assert os.path.getsize(picture) > 0
+
+
+def test_simulated_team_logs_disconnected_rounds_and_centralized_runs(tmp_path):
+    run(MappingTask(), ["--backend", "sim", "--robots", "4", "--rounds", "4", "--eval-every", "2", "--scenario",
+                        "high", "--comm-radius", "0.05", "--out", str(tmp_path / "sim")] + SMALL)
+    last = json.loads(open(tmp_path / "sim" / "log.jsonl").read().splitlines()[-1])
+    assert last["disconnected_rounds"] >= 1 and last["graph_connected"] is False
+    run_group(_robot, 1, ["--algorithm", "centralized", "--rounds", "3", "--eval-every", "3",
+                          "--out", str(tmp_path / "central")] + SMALL, timeout=120)
+    rows = [json.loads(line) for line in open(tmp_path / "central" / "log.jsonl")]
+    assert rows[-1]["bytes"] == 0 and rows[-1]["round"] == 3
+
+
+def test_path_through_a_wall_is_refused_naming_the_robot(tmp_path):
+    plan = fp.generate_floorplan(seed=0)
+    fp.save_floorplan(plan, tmp_path / "plan.png")
+    waypoints = tr.generate_trajectories(plan, robots=2, scenario="high", seed=0)
+    bad = np.array([[-0.99, -0.99], [0.0, -0.99], [0.0, 0.0], [-0.99, -0.99]])  # the outer wall's corner
+    tr.save_waypoints([waypoints[0], bad], tmp_path / "paths")
+    with pytest.raises(SystemExit, match="robot 1's path enters a wall.*2.npy"):
+        run(MappingTask(), ["--backend", "sim", "--robots", "2", "--rounds", "1", "--floorplan",
+                            str(tmp_path / "plan.png"), "--trajectories", str(tmp_path / "paths"),
+                            "--out", str(tmp_path / "run")] + SMALL)
