@@ -51,6 +51,9 @@ class Robot:
     # and refresh its data window here, RL tasks collect a rollout. Tying it to rounds (not to batches
     # drawn) gives every algorithm the same data at the same round.
     begin_round: Optional[Callable[[int], None]] = None
+    # Called with the round number after the round's last local step (e.g. collect the next rollout
+    # with the updated policy, so the evaluation that follows sees it).
+    end_round: Optional[Callable[[int], None]] = None
     # Extra fields for each log row (the same on every rank, e.g. environment steps, graph facts).
     log_fields: Optional[Callable[[], Dict[str, object]]] = None
     # Parameter groups for the optimizer (e.g. an actor and a critic with their own lr); default: all
@@ -508,6 +511,8 @@ class Session:
             self.gradients = self.steps if self.centralized else self.opt.gradient_evaluations
             if self.centralized or self.opt.round_completed:
                 break
+        if self.robot.end_round is not None:
+            self.robot.end_round(self.round)
         self.round += 1
         self.schedule.step()
         if self.progress is not None:

@@ -1,0 +1,282 @@
+"""Decentralized multi-agent RL: predator-prey with decentralized PPO (paper §V-C, experiment-spec §5).
+
+Three predator robots, one process each, learn to catch a faster heuristic prey in mpe2's
+`simple_tag` (wrapped in `cocol_dist.envs.predator_prey`). Each robot has its own actor and critic;
+its PPO updates go through the decentralized optimizer, with the actor and the critic as two
+parameter groups of one `DecentralizedOptimizer` (each group its own learning rate). Every update
+is elementwise in the parameters or a weighted sum over neighbours, so two groups of one optimizer
+compute exactly what two optimizers would, while the robot sends one flat message a round instead
+of two.
+
+One shared world. Every process steps an identical, identically seeded copy of the environment.
+At each step every robot samples its own action from its own policy (its own seeded generator)
+and the robots exchange their actions (`network.exchange` over the complete graph, purpose
+"environment", counted apart from learning traffic, which alone enters the `bytes` figures). Each
+message also carries a fingerprint of the sender's world state, so a copy that drifts (another
+seed, another library version) stops the run with an error naming the robot and the step.
+
+Iterations and rounds. One iteration = one rollout (14 episodes of 50 env cycles) followed by the
+PPO epochs on it. How the epochs map onto rounds depends on the algorithm:
+- cocol, dinno, kgt, dsgd: the epochs are the algorithm's T local steps, one communication round per
+  rollout (experiment-spec §5.4-5.5). CoCoL: T = 5 local Adam steps on the PPO loss plus
+  ⟨θ, y − g⟩ + μ/2‖θ − θᵏ‖²; the tracking gradient gᵏ⁺¹ is the first gradient of the next round, at
+  θᵏ⁺¹ on the *new* rollout's batch (tracking_gradient "reuse"); y⁰ = g⁰ come from the first rollout.
+- dsgt (and allreduce): no local steps, so each epoch is one round: 5 rounds per rollout, all on the
+  same batch, as the paper's DSGT-PPO.
+- centralized: one process, one actor and critic acting for all three predators and trained on the
+  pooled transitions, 10 epochs (one Adam step per round).
+The rollout for the next iteration is collected right after the last round of the current one, so
+the evaluation that follows reports the updated policy.
+
+Logged per evaluation (one per iteration by default): reward = the mean over the iteration's 14
+episodes of the episode's summed reward of all three predators (the paper's avg_ep_rews),
+env_steps (env cycles so far; the paper's "timesteps" count 4 per cycle, logged as
+paper_timesteps) and environment_bytes.
+"""
+from __future__ import annotations
+
+import os
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .. import topology as topo
+from ..algorithms import ALGORITHMS
+from ..network import ENVIRONMENT, CommunicationError
+from ..rl import ppo
+from ..rounds import RoundPlanner
+from ..runner import CENTRALIZED, Robot, Task
+
+ENVIRONMENT_CHANNEL = 3_000_000   # message channel of the action exchange (apart from optimizers')
+CENTRALIZED_EPOCHS = 10          # the paper's centralized main.py
+FINGERPRINT = 1                  # entries appended to each action message: the sender's world checksum
+
+
+def rounds_per_iteration(algorithm: str, epochs: int) -> int:
+    """Communication rounds per rollout: 1 where the epochs are local steps, else one per epoch."""
+    if algorithm == CENTRALIZED:
+        return epochs
+    return 1 if "local_steps" in ALGORITHMS[algorithm].hyperparameters else epochs
+
+
+class SharedWorld:
+    """This robot's copy of the world and the action exchange that keeps every copy identical."""
+
+    def __init__(self, env, actor: ppo.Actor, rank: int, n: int, seed: int, network=None):
+        self.env, self.actor, self.rank, self.n = env, actor, rank, n
+        self.generator = torch.Generator().manual_seed(seed * 1000 + rank + 1)
+        self.iteration = 0
+        self.network = network
+        if network is not None:
+            self.counter = network.new_counter()
+            self.planner = RoundPlanner(topo.complete(n), n, rank)
+
+    def fingerprint(self) -> float:
+        return float(np.float32(self.env.world_state().sum()))
+
+    def choose_actions(self, obs: np.ndarray):
+        if self.network is None:  # one process plays every predator with its one actor (centralized)
+            action, logp = self.actor.act(obs, self.generator)
+            return action.numpy(), logp.numpy()
+        action, logp = self.actor.act(obs[self.rank], self.generator)
+        mine = torch.cat([action.float(), torch.tensor([self.fingerprint()])])
+        inbox = self.network.exchange([mine], self.planner.plan(self.iteration), self.counter, ENVIRONMENT,
+                                      ENVIRONMENT_CHANNEL)
+        actions = np.zeros((self.n, ppo.ACT_DIM), dtype=np.float32)
+        log_probs = np.zeros(self.n, dtype=np.float32)  # only this robot's own log-prob is ever used
+        actions[self.rank], log_probs[self.rank] = action.numpy(), float(logp)
+        for j, (vector,) in inbox.received.items():
+            if float(vector[-1]) != float(mine[-1]):
+                raise CommunicationError(
+                    f"rank {self.rank}, iteration {self.iteration}, env cycle {self.env.cycle}: robot {j}'s copy "
+                    "of the world differs from this one (checksum of positions and velocities); every robot "
+                    "must build the environment with the same --seed and library versions")
+            actions[j] = vector[:ppo.ACT_DIM].numpy()
+        return actions, log_probs
+
+    def collect(self, episodes: int) -> ppo.Rollout:
+        rollout = ppo.collect(self.env, self.choose_actions, episodes)
+        self.iteration += 1
+        return rollout
+
+    def environment_bytes(self) -> int:
+        """Bytes all robots sent for the shared world (each sends the same on the complete graph)."""
+        return 0 if self.network is None else self.counter.summary(ENVIRONMENT)["bytes_sent"] * self.n
+
+
+class ActorCritic(torch.nn.Module):
+    """One robot's two networks, so the runner saves, averages and checks them as one model."""
+
+    def __init__(self):
+        super().__init__()
+        self.actor, self.critic = ppo.Actor(), ppo.Critic()
+
+
+class MARLTask(Task):
+    """Predator-prey with decentralized PPO: three predator robots, one process each, learn to catch a
+    heuristic prey (paper §V-C). torchrun --nproc_per_node 3 examples/marl.py --algorithm cocol --seed 0;
+    centralized: python examples/marl.py --algorithm centralized."""
+    name = "marl"
+    metrics = ("reward",)
+    default_rounds = None            # from --iterations
+    default_eval_every = None        # one evaluation per iteration (--log-every)
+    default_topology = "complete"    # the paper's nx.wheel_graph(3) is the triangle K3
+
+    def add_arguments(self, g):
+        g.add_argument("--iterations", type=int, default=400,
+                       help="PPO iterations (rollouts); the paper: about 3572 (10M of its timesteps)")
+        g.add_argument("--episodes", type=int, default=ppo.EPISODES_PER_ITERATION, help="episodes per rollout")
+        g.add_argument("--episode-steps", type=int, default=50, help="env cycles per episode (the paper: 50)")
+        g.add_argument("--epochs", type=int, default=None,
+                       help="PPO epochs per rollout for dsgt/allreduce/centralized (default 5; centralized 10); "
+                            "for cocol, dinno, kgt the epochs are --local-steps")
+        g.add_argument("--critic-lr", type=float, default=None,
+                       help="critic step size (default: the algorithm's; DSGT-PPO: 1e-5)")
+        g.add_argument("--log-every", type=int, default=1, help="evaluate (log a row) every this many iterations")
+        g.add_argument("--watch", default=None, metavar="RUN_DIR",
+                       help="no training: render one episode of RUN_DIR's saved policies to --video")
+        g.add_argument("--video", default=None, help="--watch output file (.gif)")
+
+    def algorithm_defaults(self, algorithm):
+        # experiment-spec §5.3-5.5: Adam 3e-4 (centralized, DiNNO, CoCoL), constant; DiNNO ρ = 1 constant;
+        # DSGT-PPO α_actor = 1e-2, α_critic = 1e-5. K-GT's γ and CoCoL's μ are not in the paper (no code
+        # existed): chosen here, see docs/results/marl.md.
+        return {
+            "cocol": {"lr": 3e-4, "local_steps": ppo.EPOCHS, "mu": 0.1, "inner": "adam"},
+            "dinno": {"lr": 3e-4, "local_steps": ppo.EPOCHS, "rho": 1.0, "rho_scaling": 1.0, "inner": "adam"},
+            "dsgt": {"lr": 1e-2},
+            "kgt": {"lr": 1e-2, "local_steps": ppo.EPOCHS, "outer_lr": 1.0},
+            "dsgd": {"lr": 1e-3, "local_steps": ppo.EPOCHS, "inner": "sgd"},
+            "allreduce": {"lr": 3e-4, "inner": "adam"},
+            CENTRALIZED: {"lr": 3e-4, "inner": "adam"},
+        }[algorithm]
+
+    def critic_lr(self, algorithm: str, lr: float, given: Optional[float]) -> float:
+        if given is not None:
+            return given
+        return 1e-5 if algorithm == "dsgt" else lr
+
+    def epochs(self, args) -> int:
+        alg = args.algorithm
+        if alg != CENTRALIZED and "local_steps" in ALGORITHMS[alg].hyperparameters:
+            if args.epochs is not None:
+                raise SystemExit(f"error: --epochs does not apply to {alg}: its PPO epochs are --local-steps")
+            return args.local_steps or self.algorithm_defaults(alg)["local_steps"]
+        return args.epochs or (CENTRALIZED_EPOCHS if alg == CENTRALIZED else ppo.EPOCHS)
+
+    def configure(self, args):
+        if args.watch:
+            watch(args.watch, args.video or os.path.join(args.watch, "episode.gif"), seed=args.seed,
+                  episode_steps=args.episode_steps)
+            raise SystemExit(0)
+        if args.backend != "gloo":
+            raise SystemExit("error: the MARL example runs one process per predator (gloo); it has no --backend sim")
+        if args.rounds is not None:
+            raise SystemExit("error: the MARL example counts --iterations (rollouts), not --rounds")
+        if min(args.iterations, args.episodes, args.episode_steps, args.log_every) < 1 or (args.epochs or 1) < 1:
+            raise SystemExit("error: --iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1")
+        per = rounds_per_iteration(args.algorithm, self.epochs(args))
+        args.rounds = args.iterations * per
+        if args.eval_every is None:
+            args.eval_every = args.log_every * per
+
+    def robot(self, cfg, rank, n):
+        from ..envs.predator_prey import NUM_PREDATORS, PredatorPrey
+        centralized = cfg["algorithm"] == CENTRALIZED
+        if not centralized and n != NUM_PREDATORS:
+            raise SystemExit(f"error: predator-prey has {NUM_PREDATORS} predators: start "
+                             f"{NUM_PREDATORS} processes (torchrun --nproc_per_node {NUM_PREDATORS}), got {n}")
+        from ..optimizer import default_network
+        model = ActorCritic()
+        env = PredatorPrey(seed=cfg["seed"], episode_steps=cfg["episode_steps"])
+        world = SharedWorld(env, model.actor, rank, NUM_PREDATORS, cfg["seed"],
+                            network=None if centralized else default_network())
+        per = rounds_per_iteration(cfg["algorithm"], self._epochs_from_cfg(cfg))
+        lr = cfg["optimizer"]["lr"]
+        groups = [{"params": list(model.actor.parameters()), "lr": lr},
+                  {"params": list(model.critic.parameters()),
+                   "lr": self.critic_lr(cfg["algorithm"], lr, cfg["critic_lr"])}]
+        state = {"env_steps": 0}
+
+        def new_rollout():
+            rollout = world.collect(cfg["episodes"])
+            state["env_steps"] += rollout.env_steps
+            state["returns"] = rollout.episode_returns
+            state["batch"] = (rollout.pooled_batch(model.critic) if centralized
+                              else rollout.predator_batch(rank, model.critic))
+
+        new_rollout()  # the first rollout, with θ⁰ (it also gives CoCoL's and DSGT's y⁰ = g⁰)
+
+        def end_round(k):
+            if (k + 1) % per == 0:
+                new_rollout()
+
+        def next_loss():
+            return ppo.ppo_loss(model.actor, model.critic, state["batch"])
+
+        def log_fields():
+            return {"iteration": world.iteration, "env_steps": state["env_steps"],
+                    "paper_timesteps": state["env_steps"] * ppo.AEC_STEPS_PER_CYCLE,
+                    "environment_bytes": world.environment_bytes()}
+
+        def save_state():
+            return {"generator": world.generator.get_state(), "episode_index": env.episode_index,
+                    "iteration": world.iteration, "env_steps": state["env_steps"], "batch": state["batch"],
+                    "returns": state["returns"], "counter": world.counter.state_dict() if world.network else None}
+
+        def load_state(s):
+            world.generator.set_state(s["generator"])
+            env.episode_index, world.iteration = s["episode_index"], s["iteration"]
+            state.update(env_steps=s["env_steps"], batch=s["batch"], returns=s["returns"])
+            if world.network is not None:
+                world.counter.load_state_dict(s["counter"])
+
+        describe = {"source": f"mpe2 simple_tag (paper scenario), seed {cfg['seed']}", "episodes": cfg["episodes"],
+                    "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,
+                    "epochs": self._epochs_from_cfg(cfg), "actor_parameters": ppo.num_params(model.actor),
+                    "critic_parameters": ppo.num_params(model.critic)}
+        return Robot(model=model, next_loss=next_loss, evaluate=lambda: {"reward": float(np.mean(state["returns"]))},
+                     describe=describe, end_round=end_round, log_fields=log_fields, param_groups=groups,
+                     state=save_state, load_state=load_state)
+
+    def _epochs_from_cfg(self, cfg) -> int:
+        alg = cfg["algorithm"]
+        if alg != CENTRALIZED and "local_steps" in ALGORITHMS[alg].hyperparameters:
+            return cfg["optimizer"]["local_steps"]
+        return cfg["epochs"] or (CENTRALIZED_EPOCHS if alg == CENTRALIZED else ppo.EPOCHS)
+
+
+def load_actors(run_dir: str):
+    """The saved actors of a run: one per predator (centralized: its one actor for all three)."""
+    from ..envs.predator_prey import NUM_PREDATORS
+    models = os.path.join(run_dir, "models")
+    files = sorted(f for f in os.listdir(models) if f.startswith("robot") and f.endswith(".pt")) \
+        if os.path.isdir(models) else []
+    if not files:
+        raise SystemExit(f"error: {models} holds no robot<i>.pt: did the run finish?")
+    actors = []
+    for f in files:
+        model = ActorCritic()
+        model.load_state_dict(torch.load(os.path.join(models, f), weights_only=True))
+        actors.append(model.actor.eval())
+    if len(actors) == 1:
+        return actors[0]
+    if len(actors) != NUM_PREDATORS:
+        raise SystemExit(f"error: {models} holds {len(actors)} robots; predator-prey needs {NUM_PREDATORS} (or 1)")
+    return actors
+
+
+def watch(run_dir: str, video: str, seed: int = 0, episode_steps: int = 50) -> str:
+    """Render one episode of a run's saved policies (mean actions) with the environment's renderer."""
+    from ..envs.predator_prey import record_episode
+    actors = load_actors(run_dir)
+    team = actors if isinstance(actors, list) else [actors] * 3
+
+    def policy(obs):
+        with torch.no_grad():
+            return np.stack([a(torch.as_tensor(o)).numpy() for a, o in zip(team, obs)])
+
+    frames = record_episode(policy, video, seed=seed, episode_steps=episode_steps)
+    print(f"[marl] wrote {video} ({frames} frames) from {run_dir}", flush=True)
+    return video

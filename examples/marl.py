@@ -1,0 +1,16 @@
+"""Predator-prey with decentralized PPO: three predator robots, one process each, learn to catch a faster
+heuristic prey in mpe2's simple_tag (the paper's §V-C).
+
+    torchrun --nproc_per_node 3 examples/marl.py --algorithm cocol --seed 0
+    python examples/marl.py --algorithm centralized --seed 0          # one policy on the pooled experience
+    python examples/marl.py --watch RUN_DIR --video episode.gif       # render a saved run's policies
+    python examples/marl.py --help
+
+Logs reward (the mean episodic reward of the predator team) against env_steps and bytes in the common
+JSONL format; `cocol-dist report RUN...` plots reward vs environment steps with a band over seeds.
+"""
+from cocol_dist.runner import run
+from cocol_dist.tasks.marl import MARLTask
+
+if __name__ == "__main__":
+    run(MARLTask())

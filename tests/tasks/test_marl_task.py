@@ -1,0 +1,92 @@
+"""The predator-prey example: one shared world over real gloo ranks, and a short training run."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from cocol_dist.envs.predator_prey import PredatorPrey
+from cocol_dist.network import HEADER_BYTES
+from cocol_dist.optimizer import default_network
+from cocol_dist.rl import ppo
+from cocol_dist.runner import run
+from cocol_dist.tasks.marl import MARLTask, SharedWorld, rounds_per_iteration, watch
+from harness import run_group
+
+
+def _shared_world(rank, n, other_seed_on_rank2):
+    env = PredatorPrey(seed=5 if (other_seed_on_rank2 and rank == 2) else 0)
+    torch.manual_seed(100 + rank)  # every robot its own policy
+    world = SharedWorld(env, ppo.Actor(), rank, n, seed=0, network=default_network())
+    digests = []
+    for _ in range(3):
+        rollout = world.collect(episodes=2)
+        digests.append(env.state_digest())
+    return digests, rollout.actions, world.environment_bytes()
+
+
+def test_world_copies_stay_identical_while_robots_act_on_their_own_policies():
+    results = run_group(_shared_world, 3, False, timeout=120)
+    digests, actions, env_bytes = zip(*results)
+    assert digests[0] == digests[1] == digests[2] and len(set(digests[0])) == 3  # 300 cycles, same world
+    assert np.array_equal(actions[0], actions[1]) and np.array_equal(actions[1], actions[2])
+    # each robot's column differs from the others: three policies really act
+    assert not np.allclose(actions[0][:, :, 0], actions[0][:, :, 1])
+    # 300 cycles; per cycle each robot sends 2 messages of 5 actions + 1 checksum (float32) + header
+    assert env_bytes[0] == 3 * 300 * 2 * (6 * 4 + HEADER_BYTES)
+
+
+def test_a_diverging_world_copy_stops_the_run_naming_the_robot():
+    errors = run_group(_shared_world, 3, True, timeout=120, expect_failure=True)
+    assert any("robot 2's copy of the world differs" in msg for _, msg in errors.values()), errors
+    assert all(name in ("CommunicationError", "NeighborTimeout") for name, _ in errors.values())
+
+
+def test_rounds_per_iteration_follow_the_algorithm():
+    assert rounds_per_iteration("cocol", 5) == 1 and rounds_per_iteration("kgt", 5) == 1
+    assert rounds_per_iteration("dsgt", 5) == 5 and rounds_per_iteration("centralized", 10) == 10
+
+
+def _robot(rank, n, argv):
+    return run(MARLTask(), argv)
+
+
+def test_three_predators_learn_with_cocol(tmp_path):
+    """A short run (seeded, so deterministic) whose reward ends above the random policy's."""
+    out = tmp_path / "run"
+    argv = ["--algorithm", "cocol", "--iterations", "50", "--lr", "1e-3", "--out", str(out), "--no-progress"]
+    run_group(_robot, 3, argv, timeout=400, comm_timeout=60)
+    rows = [json.loads(line) for line in open(out / "log.jsonl")]
+    assert len(rows) == 51 and rows[-1]["env_steps"] == 51 * 14 * 50
+    rewards = [r["reward_mean"] for r in rows]
+    assert np.mean(rewards[-10:]) > np.mean(rewards[:10]) + 3.0, rewards
+    # learning traffic: one round per rollout, each robot sends θ̂ and y (actor + critic) to 2 neighbours
+    d = 9477 + 9217
+    assert rows[-1]["bytes"] == 50 * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
+    assert rows[-1]["environment_bytes"] > 0 and rows[-1]["paper_timesteps"] == 4 * rows[-1]["env_steps"]
+    config = json.load(open(out / "config.json"))
+    assert config["optimizer"]["local_steps"] == 5 and config["data"]["rounds_per_iteration"] == 1
+    video = watch(str(out), str(tmp_path / "episode.gif"), episode_steps=5)
+    assert os.path.getsize(video) > 0
+
+
+def test_centralized_and_dsgt_count_rounds_per_rollout(tmp_path):
+    run_group(_robot, 1, ["--algorithm", "centralized", "--iterations", "2", "--episodes", "2", "--out",
+                          str(tmp_path / "c"), "--no-progress"], timeout=120)
+    rows = [json.loads(line) for line in open(tmp_path / "c" / "log.jsonl")]
+    assert [r["round"] for r in rows] == [0, 10, 20] and rows[-1]["bytes"] == 0
+    run_group(_robot, 3, ["--algorithm", "dsgt", "--iterations", "2", "--episodes", "2", "--out",
+                          str(tmp_path / "d"), "--no-progress"], timeout=120)
+    rows = [json.loads(line) for line in open(tmp_path / "d" / "log.jsonl")]
+    assert [r["round"] for r in rows] == [0, 5, 10] and rows[-1]["env_steps"] == 3 * 2 * 50
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--rounds", "10"], "counts --iterations"),
+    (["--backend", "sim", "--robots", "3"], "no --backend sim"),
+    (["--algorithm", "cocol", "--epochs", "3"], "--epochs does not apply"),
+])
+def test_flags_the_example_refuses(argv, message):
+    with pytest.raises(SystemExit, match=message):
+        run(MARLTask(), argv + ["--no-progress"])
