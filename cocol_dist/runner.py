@@ -144,7 +144,8 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     h = p.add_argument_group("optimizer (defaults: the paper codebase's values for this task and algorithm)")
     h.add_argument("--lr", type=float, help="initial local step size")
     h.add_argument("--lr-final", type=float, help="final step size of a log-linear decay over the rounds")
-    h.add_argument("--local-steps", type=int, help="local steps T per round (cocol, dinno, kgt, dsgd)")
+    h.add_argument("--local-steps", type=int,
+                   help="local steps T per round (cocol, dinno, kgt, dsgd; centralized: its steps per round)")
     h.add_argument("--mu", type=float, help="CoCoL proximal weight μ")
     h.add_argument("--rho", type=float, help="DiNNO initial penalty ρ")
     h.add_argument("--rho-scaling", type=float, help="DiNNO per-round growth of ρ")
@@ -171,7 +172,8 @@ def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
         if value is None:
             continue
         cls = ALGORITHMS.get(algorithm)
-        takes = key in ("lr", "lr_final") or (key == "inner" and (cls is None or cls.default_inner)) or (
+        takes = key in ("lr", "lr_final") or (key in ("inner", "local_steps") and cls is None) or (
+            key == "inner" and cls is not None and cls.default_inner) or (
             cls is not None and (key in cls.hyperparameters or key in cls.options))
         if not takes:
             raise SystemExit(f"error: --{flag.replace('_', '-')} does not apply to --algorithm {algorithm}")
@@ -389,6 +391,8 @@ class Session:
         lr_final = opt_cfg.pop("lr_final", None)
         self.graph = None
         if self.centralized:
+            # steps of the one model per round (a task may match the decentralized runs' local steps)
+            self.centralized_steps = int(opt_cfg.pop("local_steps", 1))
             from .optimizer import INNER_OPTIMIZERS
             self.opt = INNER_OPTIMIZERS[opt_cfg.get("inner", "adam")](self._params(), lr=opt_cfg["lr"])
         else:
@@ -502,14 +506,15 @@ class Session:
         return loss
 
     def train_round(self) -> None:
-        """One communication round: the algorithm's local steps (one step for centralized)."""
+        """One communication round: the algorithm's local steps (centralized: its `local_steps`, default 1)."""
         if self.robot.begin_round is not None:
             self.robot.begin_round(self.round)
         while True:
             self.opt.step(self.closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
             self.steps += 1
             self.gradients = self.steps if self.centralized else self.opt.gradient_evaluations
-            if self.centralized or self.opt.round_completed:
+            if (self.centralized and self.steps % self.centralized_steps == 0) or (
+                    not self.centralized and self.opt.round_completed):
                 break
         if self.robot.end_round is not None:
             self.robot.end_round(self.round)

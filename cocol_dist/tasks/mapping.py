@@ -196,7 +196,8 @@ class MappingTask(Task):
             "kgt": {"lr": 5e-3, "local_steps": 5, "outer_lr": 1.0},
             "dsgd": {"lr": 1e-3, "inner": "sgd"},
             "allreduce": {**decay, "inner": "adam"},
-            CENTRALIZED: {**decay, "inner": "adam"},
+            # as many steps per round as CoCoL/DiNNO take locally, each on every robot's batch pooled
+            CENTRALIZED: {**decay, "local_steps": 5, "inner": "adam"},
         }[algorithm]
 
     # -- the world ----------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ PPO epochs on it. How the epochs map onto rounds depends on the algorithm:
 - dsgt (and allreduce): no local steps, so each epoch is one round: 5 rounds per rollout, all on the
   same batch, as the paper's DSGT-PPO.
 - centralized: one process, one actor and critic acting for all three predators and trained on the
-  pooled transitions, 10 epochs (one Adam step per round).
+  pooled transitions, 10 epochs (its local steps), one round per rollout.
 The rollout for the next iteration is collected right after the last round of the current one, so
 the evaluation that follows reports the updated policy.
 
@@ -55,9 +55,11 @@ FINGERPRINT = 1                  # entries appended to each action message: the 
 
 def rounds_per_iteration(algorithm: str, epochs: int) -> int:
     """Communication rounds per rollout: 1 where the epochs are local steps, else one per epoch."""
-    if algorithm == CENTRALIZED:
-        return epochs
-    return 1 if "local_steps" in ALGORITHMS[algorithm].hyperparameters else epochs
+    return 1 if _epochs_are_local_steps(algorithm) else epochs
+
+
+def _epochs_are_local_steps(algorithm: str) -> bool:
+    return algorithm == CENTRALIZED or "local_steps" in ALGORITHMS[algorithm].hyperparameters
 
 
 class SharedWorld:
@@ -129,8 +131,8 @@ class MARLTask(Task):
         g.add_argument("--episodes", type=int, default=ppo.EPISODES_PER_ITERATION, help="episodes per rollout")
         g.add_argument("--episode-steps", type=int, default=50, help="env cycles per episode (the paper: 50)")
         g.add_argument("--epochs", type=int, default=None,
-                       help="PPO epochs per rollout for dsgt/allreduce/centralized (default 5; centralized 10); "
-                            "for cocol, dinno, kgt the epochs are --local-steps")
+                       help="PPO epochs per rollout for dsgt/allreduce (default 5); for cocol, dinno, kgt and "
+                            "centralized the epochs are --local-steps")
         g.add_argument("--critic-lr", type=float, default=None,
                        help="critic step size (default: the algorithm's; DSGT-PPO: 1e-5)")
         g.add_argument("--log-every", type=int, default=1, help="evaluate (log a row) every this many iterations")
@@ -149,7 +151,7 @@ class MARLTask(Task):
             "kgt": {"lr": 1e-2, "local_steps": ppo.EPOCHS, "outer_lr": 1.0},
             "dsgd": {"lr": 1e-3, "local_steps": ppo.EPOCHS, "inner": "sgd"},
             "allreduce": {"lr": 3e-4, "inner": "adam"},
-            CENTRALIZED: {"lr": 3e-4, "inner": "adam"},
+            CENTRALIZED: {"lr": 3e-4, "local_steps": CENTRALIZED_EPOCHS, "inner": "adam"},
         }[algorithm]
 
     def critic_lr(self, algorithm: str, lr: float, given: Optional[float]) -> float:
@@ -159,11 +161,11 @@ class MARLTask(Task):
 
     def epochs(self, args) -> int:
         alg = args.algorithm
-        if alg != CENTRALIZED and "local_steps" in ALGORITHMS[alg].hyperparameters:
+        if _epochs_are_local_steps(alg):
             if args.epochs is not None:
                 raise SystemExit(f"error: --epochs does not apply to {alg}: its PPO epochs are --local-steps")
             return args.local_steps or self.algorithm_defaults(alg)["local_steps"]
-        return args.epochs or (CENTRALIZED_EPOCHS if alg == CENTRALIZED else ppo.EPOCHS)
+        return args.epochs or ppo.EPOCHS
 
     def configure(self, args):
         if args.watch:
@@ -241,10 +243,9 @@ class MARLTask(Task):
                      state=save_state, load_state=load_state)
 
     def _epochs_from_cfg(self, cfg) -> int:
-        alg = cfg["algorithm"]
-        if alg != CENTRALIZED and "local_steps" in ALGORITHMS[alg].hyperparameters:
+        if _epochs_are_local_steps(cfg["algorithm"]):
             return cfg["optimizer"]["local_steps"]
-        return cfg["epochs"] or (CENTRALIZED_EPOCHS if alg == CENTRALIZED else ppo.EPOCHS)
+        return cfg["epochs"] or ppo.EPOCHS
 
 
 def load_actors(run_dir: str):

@@ -45,7 +45,7 @@ def test_a_diverging_world_copy_stops_the_run_naming_the_robot():
 
 def test_rounds_per_iteration_follow_the_algorithm():
     assert rounds_per_iteration("cocol", 5) == 1 and rounds_per_iteration("kgt", 5) == 1
-    assert rounds_per_iteration("dsgt", 5) == 5 and rounds_per_iteration("centralized", 10) == 10
+    assert rounds_per_iteration("dsgt", 5) == 5 and rounds_per_iteration("centralized", 10) == 1
 
 
 def _robot(rank, n, argv):
@@ -75,7 +75,7 @@ def test_centralized_and_dsgt_count_rounds_per_rollout(tmp_path):
     run_group(_robot, 1, ["--algorithm", "centralized", "--iterations", "2", "--episodes", "2", "--out",
                           str(tmp_path / "c"), "--no-progress"], timeout=120)
     rows = [json.loads(line) for line in open(tmp_path / "c" / "log.jsonl")]
-    assert [r["round"] for r in rows] == [0, 10, 20] and rows[-1]["bytes"] == 0
+    assert [r["round"] for r in rows] == [0, 1, 2] and rows[-1]["bytes"] == 0 and rows[-1]["steps"] == 20
     run_group(_robot, 3, ["--algorithm", "dsgt", "--iterations", "2", "--episodes", "2", "--out",
                           str(tmp_path / "d"), "--no-progress"], timeout=120)
     rows = [json.loads(line) for line in open(tmp_path / "d" / "log.jsonl")]
