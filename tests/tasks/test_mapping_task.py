@@ -101,3 +101,14 @@ def test_path_through_a_wall_is_refused_naming_the_robot(tmp_path):
         run(MappingTask(), ["--backend", "sim", "--robots", "2", "--rounds", "1", "--floorplan",
                             str(tmp_path / "plan.png"), "--trajectories", str(tmp_path / "paths"),
                             "--out", str(tmp_path / "run")] + SMALL)
+
+
+def _robot_with_own_radius(rank, n, argv):
+    # at round 0: radius 0.556 links all four robots, 0.4 only 0-1, 0-2 and 2-3
+    return run(MappingTask(), argv + ["--comm-radius", "0.556" if rank == 0 else "0.4"])
+
+
+def test_ranks_that_build_different_graphs_are_stopped(tmp_path):
+    argv = ["--rounds", "2", "--eval-every", "2", "--timeout", "10", "--out", str(tmp_path / "run")] + SMALL
+    errors = run_group(_robot_with_own_radius, 4, argv, timeout=120, comm_timeout=10, expect_failure=True)
+    assert any("disagree on the graph of round 0" in msg for _, msg in errors.values()), errors
