@@ -5,6 +5,8 @@
     cocol-dist topology random 10 --fiedler 1.0
     cocol-dist info
     cocol-dist report runs/cocol runs/dsgd --out report/
+    cocol-dist floorplan --out plan/ --scenario high          # a plan, paths and a picture for mapping
+    cocol-dist maps runs/mapping-cocol runs/mapping-dinno --out maps.png
 """
 from __future__ import annotations
 
@@ -207,6 +209,56 @@ def report(run_dirs, out_dir, metrics, thresholds, higher_is_better, band):
     click.echo("Wrote:")
     for path in written.values():
         click.echo(f"  {path}")
+
+
+@main.command()
+@click.option("--out", "-o", "out_dir", required=True, help="Directory for floorplan.png, trajectories/, world.png.")
+@click.option("--floorplan", default=None, help="Use this occupancy PNG instead of generating one.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the generated plan and paths.")
+@click.option("--size", type=int, nargs=2, default=(400, 540), show_default=True, metavar="ROWS COLS",
+              help="Size of a generated plan in pixels.")
+@click.option("--robots", "-n", type=int, default=7, show_default=True, help="Paths to generate.")
+@click.option("--scenario", type=click.Choice(["low", "high"]), default="low", show_default=True,
+              help="low heterogeneity (shared routes) or high (each robot its own rooms).")
+@click.option("--scans-per-robot", type=int, default=2430, show_default=True, help="About this many poses per path.")
+def floorplan(out_dir, floorplan, seed, size, robots, scenario, scans_per_robot):
+    """Write a floor plan and robot paths for examples/mapping.py (--floorplan/--trajectories), and a picture."""
+    import os
+
+    from .data import floorplan as fp, trajectories as tr
+    from .tasks.mapping import draw_world
+
+    try:
+        plan = fp.FloorPlan(fp.load_floorplan(floorplan)) if floorplan else fp.generate_floorplan(seed=seed,
+                                                                                                   size=tuple(size))
+        paths = tr.generate_trajectories(plan, robots=robots, scenario=scenario, seed=seed,
+                                         scans_per_robot=scans_per_robot)
+        os.makedirs(out_dir, exist_ok=True)
+        fp.save_floorplan(plan.occupancy, os.path.join(out_dir, "floorplan.png"))
+        tr.save_waypoints(paths, os.path.join(out_dir, "trajectories"))
+        picture = draw_world(out_dir, os.path.join(out_dir, "world.png"))
+    except (ValueError, OSError) as e:
+        raise click.ClickException(str(e)) from None
+    overlap = tr.path_overlap([tr.interpolate(fp.normalized_to_world(w, plan.shape)) for w in paths], plan.shape)
+    click.echo(f"plan {plan.shape[0]}x{plan.shape[1]} px, free {plan.free_fraction:.0%}; {robots} paths "
+               f"({scenario} heterogeneity, mean overlap {overlap.mean():.2f})")
+    click.echo(f"Wrote:\n  {os.path.join(out_dir, 'floorplan.png')}\n  {os.path.join(out_dir, 'trajectories')}/"
+               f"1..{robots}.npy\n  {picture}")
+    click.echo(f"Train on it: torchrun --nproc_per_node {robots} examples/mapping.py --floorplan "
+               f"{os.path.join(out_dir, 'floorplan.png')} --trajectories {os.path.join(out_dir, 'trajectories')}")
+
+
+@main.command()
+@click.argument("run_dirs", nargs=-1, required=True, metavar="RUN_DIR...")
+@click.option("--out", "-o", "out_png", required=True, help="PNG to write.")
+@click.option("--robot", type=int, default=0, show_default=True, help="Whose model to draw in each run.")
+def maps(run_dirs, out_png, robot):
+    """Draw the ground truth beside one robot's reconstructed map in each mapping run, with its SSIM."""
+    from .tasks.mapping import draw_maps
+    try:
+        click.echo(draw_maps(list(run_dirs), out_png, robot=robot))
+    except (FileNotFoundError, ValueError, OSError) as e:
+        raise click.ClickException(str(e)) from None
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -178,3 +178,20 @@ def test_console_script_entry_point():
 
     eps = [ep for ep in entry_points(group="console_scripts") if ep.name == "cocol-dist"]
     assert eps and eps[0].value == "cocol_dist.cli:main" and eps[0].load() is main
+
+
+def test_floorplan_writes_a_plan_paths_and_a_picture_that_train_reads(tmp_path):
+    from cocol_dist.data import floorplan as fp, trajectories as tr
+    result = CliRunner().invoke(main, ["floorplan", "--out", str(tmp_path), "--robots", "3", "--scenario", "high",
+                                       "--scans-per-robot", "300"])
+    assert result.exit_code == 0, result.output
+    assert "--trajectories" in result.output and (tmp_path / "world.png").stat().st_size > 0
+    assert fp.load_floorplan(tmp_path / "floorplan.png").shape == (400, 540)
+    assert len(tr.load_waypoints(tmp_path / "trajectories")) == 3
+
+
+def test_floorplan_and_maps_name_a_missing_file(tmp_path):
+    result = CliRunner().invoke(main, ["floorplan", "--out", str(tmp_path), "--floorplan", str(tmp_path / "no.png")])
+    assert result.exit_code != 0 and "no.png" in result.output
+    result = CliRunner().invoke(main, ["maps", str(tmp_path / "norun"), "--out", str(tmp_path / "m.png")])
+    assert result.exit_code != 0 and "norun" in result.output

@@ -387,10 +387,16 @@ class _DiskSchedule(topo.TimeVarying):
 # -- pictures (the paper's Figs. 4-5) -------------------------------------------------------------
 
 def load_run_world(run_dir: str):
-    """(config, World) of a finished run, rebuilt from the plan and waypoints it saved."""
+    """(config, World, task) of a run directory, rebuilt from the plan and waypoints it saved (or of a
+    directory `cocol-dist floorplan` wrote: floorplan.png and trajectories/, default settings)."""
     import json
-    with open(os.path.join(run_dir, "config.json")) as f:
-        cfg = json.load(f)
+    from ..runner import build_parser
+    config = os.path.join(run_dir, "config.json")
+    if os.path.exists(config):
+        with open(config) as f:
+            cfg = json.load(f)
+    else:
+        cfg = vars(build_parser(MappingTask()).parse_args([]))
     cfg = {**cfg, "floorplan": os.path.join(run_dir, "floorplan.png"),
            "trajectories": os.path.join(run_dir, "trajectories"), "val_scans": 1}
     task = MappingTask()
