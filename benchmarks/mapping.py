@@ -43,7 +43,7 @@ SLUG = {label: label.split(" ")[0] + ("-code" if "code" in label else "") for la
 PAPER = {"centralized": (0.89, 0.88, 0.012, 0.016, 0.94, 0.90), "dsgt": (4.60, 4.79, 0.295, 0.297, 0.10, 0.07),
          "kgt": (4.78, 5.28, 0.303, 0.298, 0.09, 0.07), "dinno": (2.79, 2.94, 0.125, 0.127, 0.66, 0.64),
          "cocol": (1.13, 1.36, 0.034, 0.040, 0.88, 0.85)}
-SSIM_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
+SSIM_THRESHOLDS = (0.1, 0.15, 0.2, 0.3, 0.5)
 
 
 def command(label, scenario, args, out):
@@ -106,6 +106,33 @@ def main():
     write_markdown(args)
 
 
+def bandwidth_bars(runs, thresholds, out_png, title):
+    """The paper's Fig. 4: MB each decentralized run needed to first reach each SSIM threshold."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    rows = report.threshold_table([r for _, r in runs], "ssim", thresholds, True)
+    decentralized = [(label, row) for (label, run), row in zip(runs, rows) if not run.centralized]
+    fig = Figure(figsize=(6.4, 3.8))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    width = 0.8 / max(1, len(decentralized))
+    for k, (label, row) in enumerate(decentralized):
+        mb = [c["mb"] if c["round"] is not None else 0.0 for c in row["thresholds"]]
+        xs = [i + k * width for i in range(len(thresholds))]
+        ax.bar(xs, [m / 1e3 for m in mb], width, label=label, color=f"C{k}")
+        for x, c in zip(xs, row["thresholds"]):
+            if c["round"] is None:
+                ax.text(x, 0, "never", rotation=90, ha="center", va="bottom", fontsize="x-small")
+    ax.set_xticks([i + 0.4 - width / 2 for i in range(len(thresholds))])
+    ax.set_xticklabels([f"SSIM ≥ {t:g}" for t in thresholds])
+    ax.set_ylabel("GB, all robots")
+    ax.set_title(title)
+    ax.legend(fontsize="x-small")
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=120)
+    return out_png
+
+
 def _final(run, metric):
     return run.rows[-1][f"{metric}_mean"]
 
@@ -142,6 +169,8 @@ def write_markdown(args):
         plots = report.report(dirs, os.path.join(pictures, f"{scenario}-report"), metrics=["ssim", "val_loss"],
                               thresholds=list(SSIM_THRESHOLDS), higher_is_better=True)
         thresholds = report.markdown_table([r for _, r in runs], "ssim", SSIM_THRESHOLDS, True)
+        bars = bandwidth_bars(runs, SSIM_THRESHOLDS, os.path.join(pictures, f"{scenario}-bandwidth.png"),
+                              f"bandwidth to SSIM thresholds ({scenario} heterogeneity)")
         disconnected = {label: r.rows[-1].get("disconnected_rounds") for label, r in runs
                         if r.rows[-1].get("disconnected_rounds") is not None}
         rel = lambda p: os.path.relpath(p, args.out)  # noqa: E731
@@ -156,6 +185,7 @@ Robot 0's map at the end of each run (centralized: its one model), with its SSIM
 Bandwidth to reach SSIM thresholds (mean over robots; the paper's Fig. 4):
 
 {thresholds}
+![bandwidth to SSIM thresholds]({rel(bars)})
 ![ssim vs bytes]({rel(plots['ssim_vs_bytes'])})
 ![ssim vs rounds]({rel(plots['ssim_vs_rounds'])})
 ![validation loss vs rounds]({rel(plots['val_loss_vs_rounds'])})
