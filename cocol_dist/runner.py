@@ -334,7 +334,8 @@ class Session:
     def __init__(self, task: Task, args: argparse.Namespace):
         self.task, self.args = task, args
         task.configure(args)
-        if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0 or (args.threads or 1) < 1:
+        if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0 or (
+                args.threads is not None and args.threads < 1):
             raise SystemExit("error: --rounds, --eval-every and --threads must be >= 1, --checkpoint-every >= 0")
         self.opt_cfg = optimizer_config(task, args)
         self.centralized = args.algorithm == CENTRALIZED

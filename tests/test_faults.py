@@ -152,7 +152,8 @@ def test_link_failure_flag_cuts_the_traffic_and_training_goes_on(mnist_dir, tmp_
 
 
 @pytest.mark.parametrize("extra,text", [
-    (["--rounds", "0"], "--rounds and --eval-every must be >= 1"),
+    (["--rounds", "0"], "--rounds, --eval-every and --threads must be >= 1"),
+    (["--threads", "0"], "--rounds, --eval-every and --threads must be >= 1"),
     (["--link-failure", "1.5"], "link failure probability must be in [0, 1)"),
 ])
 def test_bad_run_flags_end_with_one_line(mnist_dir, tmp_path, extra, text):
