@@ -13,11 +13,8 @@ Writes docs/results/mapping.md and its pictures; re-running skips finished runs.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import shlex
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -27,6 +24,7 @@ import psutil
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from cocol_dist import report  # noqa: E402
+from jobs import finished as _finished, run_job, wall_seconds  # noqa: E402
 
 SCENARIOS = ("low", "high")
 # label -> (algorithm, extra flags). "cocol (code)" is the paper codebase's setting for this task.
@@ -63,23 +61,13 @@ def run_dir(args, scenario, label):
 
 
 def finished(path, args) -> bool:
-    done = os.path.join(path, "done")
-    return os.path.exists(done) and json.load(open(done))["settings"] == settings(args)
+    return _finished(path, settings(args))
 
 
 def run_one(job, args, env):
     scenario, label = job
     out = run_dir(args, scenario, label)
-    if finished(out, args):
-        return
-    subprocess.run(["rm", "-rf", out], check=True)
-    cmd = command(label, scenario, args, out)
-    print(f"== {shlex.join(cmd)}", flush=True)
-    t0 = time.perf_counter()
-    with open(out + ".txt", "w") as log:
-        subprocess.run(cmd, cwd=ROOT, env=env, check=True, stdout=log, stderr=subprocess.STDOUT)
-    with open(os.path.join(out, "done"), "w") as f:
-        json.dump({"seconds": time.perf_counter() - t0, "settings": settings(args)}, f)
+    run_job(command(label, scenario, args, out), out, settings(args), ROOT, env)
 
 
 def main():
@@ -147,7 +135,7 @@ def write_markdown(args):
             path = run_dir(args, scenario, label)
             if finished(path, args):
                 done[(scenario, label)] = report.load_run(path)
-                wall[(scenario, label)] = json.load(open(os.path.join(path, "done")))["seconds"]
+                wall[(scenario, label)] = wall_seconds(path)
     for label in RUNS:
         cells = []
         for metric in ("val_loss", "mse", "ssim"):

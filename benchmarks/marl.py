@@ -11,11 +11,8 @@ bytes to reward thresholds; re-running skips finished runs.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
-import shlex
-import subprocess
 import sys
 import time
 
@@ -25,6 +22,7 @@ import psutil
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from cocol_dist import report  # noqa: E402
+from jobs import finished as _finished, run_job, wall_seconds  # noqa: E402
 
 ALGORITHMS = ["cocol", "dinno", "kgt", "dsgt", "centralized"]
 ADAM_BASED = {"cocol", "dinno", "centralized"}  # their lr is --adam-lr; DSGT/K-GT keep their SGD steps
@@ -52,8 +50,7 @@ def run_dir(args, alg, seed):
 
 
 def finished(path, args) -> bool:
-    done = os.path.join(path, "done")
-    return os.path.exists(done) and json.load(open(done))["settings"] == settings(args)
+    return _finished(path, settings(args))
 
 
 def main():
@@ -72,18 +69,9 @@ def main():
         for seed in args.seeds:  # seeds outermost: a partial benchmark still covers every algorithm
             for alg in args.algorithms:
                 out = run_dir(args, alg, seed)
-                if finished(out, args):
-                    continue
-                subprocess.run(["rm", "-rf", out], check=True)
-                os.makedirs(args.runs, exist_ok=True)
-                cmd = command(alg, seed, args, out)
-                print(f"== {shlex.join(cmd)}", flush=True)
-                t0 = time.perf_counter()
-                with open(out + ".txt", "w") as log:
-                    subprocess.run(cmd, cwd=ROOT, env=env, check=True, stdout=log, stderr=subprocess.STDOUT)
-                with open(os.path.join(out, "done"), "w") as f:
-                    json.dump({"seconds": time.perf_counter() - t0, "settings": settings(args)}, f)
-                write_markdown(args)
+                if not finished(out, args):
+                    run_job(command(alg, seed, args, out), out, settings(args), ROOT, env)
+                    write_markdown(args)
     write_markdown(args)
 
 
@@ -96,7 +84,7 @@ def write_markdown(args):
             path = run_dir(args, alg, seed)
             if finished(path, args):
                 runs.append(report.load_run(path))
-                wall.setdefault(alg, []).append(json.load(open(os.path.join(path, "done")))["seconds"])
+                wall.setdefault(alg, []).append(wall_seconds(path))
     if not runs:
         return
     plot_steps = report.plot_metric(runs, "reward", "env_steps", os.path.join(pictures, "reward_vs_env_steps.png"),
