@@ -54,7 +54,8 @@ class Robot:
     # Called with the round number after the round's last local step (e.g. collect the next rollout
     # with the updated policy, so the evaluation that follows sees it).
     end_round: Optional[Callable[[int], None]] = None
-    # Extra fields for each log row (the same on every rank, e.g. environment steps, graph facts).
+    # Extra fields for each log row, called on the rank that writes the log (rank 0): values every
+    # rank would agree on, e.g. environment steps, graph facts.
     log_fields: Optional[Callable[[], Dict[str, object]]] = None
     # Parameter groups for the optimizer (e.g. an actor and a critic with their own lr); default: all
     # of model.parameters() in one group.
@@ -471,7 +472,7 @@ class Session:
         self.model.train()
         local_rows = metrics if isinstance(metrics, list) else [metrics]
         if self.centralized:
-            rows, vectors, traffic = local_rows, None, [(0, 0, 0)]
+            rows, vectors, traffic = [{m: r[m] for m in task.metrics} for r in local_rows], None, [(0, 0, 0)]
         else:
             names = list(task.metrics)
             local = torch.tensor([[row[m] for m in names] + list(t) for row, t in

@@ -8,8 +8,9 @@ What each robot sees, round by round:
 - Motion is tied to rounds: at round k the robot stands at pose p(k) = (W − 1 + k·s) mod M (s =
   --scans-per-round, M poses on its loop) and trains only on the latest W scans (--window), a sliding
   window along its path. Every algorithm therefore sees the same data at the same round, however many
-  batches it draws per round (the paper's code moved robots per batch consumed, so DiNNO and K-GT
-  travelled five times faster than CoCoL; experiment-spec §4.4).
+  batches it draws per round (the paper's code moved robots per batch consumed, so DiNNO and K-GT,
+  with 5 batches a round, travelled 2.5 times as fast as CoCoL with 2 and 5 times as fast as DSGT;
+  experiment-spec §4.4).
 - The graph of round k is the disk graph of the robots' positions at p(k) with radius --comm-radius
   (a fraction of the map diagonal); every rank computes all robots' positions from the same files,
   so all ranks agree on it without talking (the message header's graph hash checks that they do).
@@ -285,6 +286,9 @@ class MappingTask(Task):
             state["round"] = k
             for s in movers:
                 s.move_to(k)
+
+        if cfg["topology"] != "disk":
+            return begin_round, None  # the graph facts below describe the disk graph only
 
         def log_fields():
             k = state["round"]

@@ -131,8 +131,8 @@ class MARLTask(Task):
         g.add_argument("--episodes", type=int, default=ppo.EPISODES_PER_ITERATION, help="episodes per rollout")
         g.add_argument("--episode-steps", type=int, default=50, help="env cycles per episode (the paper: 50)")
         g.add_argument("--epochs", type=int, default=None,
-                       help="PPO epochs per rollout for dsgt/allreduce (default 5); for cocol, dinno, kgt and "
-                            "centralized the epochs are --local-steps")
+                       help="PPO epochs per rollout for dsgt/allreduce (default 5); for cocol, dinno, kgt, dsgd "
+                            "and centralized the epochs are --local-steps")
         g.add_argument("--critic-lr", type=float, default=None,
                        help="critic step size (default: the algorithm's; DSGT-PPO: 1e-5)")
         g.add_argument("--log-every", type=int, default=1, help="evaluate (log a row) every this many iterations")
@@ -142,10 +142,10 @@ class MARLTask(Task):
 
     def algorithm_defaults(self, algorithm):
         # experiment-spec §5.3-5.5: Adam 3e-4 (centralized, DiNNO, CoCoL), constant; DiNNO ρ = 1 constant;
-        # DSGT-PPO α_actor = 1e-2, α_critic = 1e-5. K-GT's γ and CoCoL's μ are not in the paper (no code
-        # existed): chosen here, see docs/results/marl.md.
+        # DSGT-PPO α_actor = 1e-2, α_critic = 1e-5; CoCoL T = 5, μ = 1e-3 (the paper's text for the tasks after
+        # MNIST). K-GT's γ is in neither paper nor code (no K-GT-PPO existed): chosen here.
         return {
-            "cocol": {"lr": 3e-4, "local_steps": ppo.EPOCHS, "mu": 0.1, "inner": "adam"},
+            "cocol": {"lr": 3e-4, "local_steps": ppo.EPOCHS, "mu": 1e-3, "inner": "adam"},
             "dinno": {"lr": 3e-4, "local_steps": ppo.EPOCHS, "rho": 1.0, "rho_scaling": 1.0, "inner": "adam"},
             "dsgt": {"lr": 1e-2},
             "kgt": {"lr": 1e-2, "local_steps": ppo.EPOCHS, "outer_lr": 1.0},
