@@ -8,12 +8,14 @@ is elementwise in the parameters or a weighted sum over neighbours, so two group
 compute exactly what two optimizers would, while the robot sends one flat message a round instead
 of two.
 
-One shared world. Every process steps an identical, identically seeded copy of the environment.
-At each step every robot samples its own action from its own policy (its own seeded generator)
-and the robots exchange their actions (`network.exchange` over the complete graph, purpose
-"environment", counted apart from learning traffic, which alone enters the `bytes` figures). Each
-message also carries a fingerprint of the sender's world state, so a copy that drifts (another
-seed, another library version) stops the run with an error naming the robot and the step.
+One shared world. Every process steps an identical, identically seeded copy of the environment, and
+every robot acts with its own policy. The copies are kept identical through `network.exchange` over
+the complete graph, purpose "environment" (counted apart from learning traffic, which alone enters
+the `bytes` figures): by default the robots share their actors once per rollout and each process
+evaluates all three policies with per-robot noise generators seeded alike everywhere; with
+--world-sync actions they exchange their sampled actions at every step instead (see SharedWorld).
+Each message carries a checksum of the sender's world state, so a copy that drifts (another seed,
+another library version) stops the run with an error naming the robot.
 
 Iterations and rounds. One iteration = one rollout (14 episodes of 50 env cycles) followed by the
 PPO epochs on it. How the epochs map onto rounds depends on the algorithm:
@@ -50,7 +52,7 @@ from ..runner import CENTRALIZED, Robot, Task
 
 ENVIRONMENT_CHANNEL = 3_000_000   # message channel of the action exchange (apart from optimizers')
 CENTRALIZED_EPOCHS = 10          # the paper's centralized main.py
-FINGERPRINT = 1                  # entries appended to each action message: the sender's world checksum
+SYNC_MODES = ("policies", "actions")
 
 
 def rounds_per_iteration(algorithm: str, epochs: int) -> int:
@@ -63,41 +65,72 @@ def _epochs_are_local_steps(algorithm: str) -> bool:
 
 
 class SharedWorld:
-    """This robot's copy of the world and the action exchange that keeps every copy identical."""
+    """This robot's copy of the world and the exchange that keeps every copy identical.
 
-    def __init__(self, env, actor: ppo.Actor, rank: int, n: int, seed: int, network=None):
-        self.env, self.actor, self.rank, self.n = env, actor, rank, n
-        self.generator = torch.Generator().manual_seed(seed * 1000 + rank + 1)
+    sync="policies" (default): at the start of each iteration the robots exchange their actors'
+    parameters (one message per neighbour per rollout); every process then evaluates every robot's
+    policy itself, drawing robot j's exploration noise from generator j, seeded alike everywhere, so
+    all processes compute the same actions bit for bit without talking during the rollout.
+    sync="actions": the robots exchange their sampled actions at every env step (700 small messages per
+    rollout): slower in lock step, but it needs no bit-identical floating point across machines.
+    Either way the message carries a checksum of the sender's world, compared on receipt."""
+
+    def __init__(self, env, actor: ppo.Actor, rank: int, n: int, seed: int, network=None, sync: str = "policies"):
+        if sync not in SYNC_MODES:
+            raise ValueError(f"sync must be one of {SYNC_MODES}, got {sync!r}")
+        self.env, self.actor, self.rank, self.n, self.sync = env, actor, rank, n, sync
+        self.generators = [torch.Generator().manual_seed(seed * 1000 + j + 1) for j in range(n)]
         self.iteration = 0
         self.network = network
+        self.team = None
         if network is not None:
             self.counter = network.new_counter()
             self.planner = RoundPlanner(topo.complete(n), n, rank)
+            if sync == "policies":
+                self.team = [actor if j == rank else ppo.Actor() for j in range(n)]
 
     def fingerprint(self) -> float:
+        if self.env.cycle is None:  # no episode started yet: the library's initial state is arbitrary
+            return 0.0
         return float(np.float32(self.env.world_state().sum()))
 
-    def choose_actions(self, obs: np.ndarray):
-        if self.network is None:  # one process plays every predator with its one actor (centralized)
-            action, logp = self.actor.act(obs, self.generator)
-            return action.numpy(), logp.numpy()
-        action, logp = self.actor.act(obs[self.rank], self.generator)
-        mine = torch.cat([action.float(), torch.tensor([self.fingerprint()])])
+    def _exchange(self, vector: torch.Tensor):
+        """Send this robot's vector plus its world checksum to every other robot; their vectors by rank."""
+        mine = torch.cat([vector.detach().float().reshape(-1), torch.tensor([self.fingerprint()])])
         inbox = self.network.exchange([mine], self.planner.plan(self.iteration), self.counter, ENVIRONMENT,
                                       ENVIRONMENT_CHANNEL)
-        actions = np.zeros((self.n, ppo.ACT_DIM), dtype=np.float32)
-        log_probs = np.zeros(self.n, dtype=np.float32)  # only this robot's own log-prob is ever used
-        actions[self.rank], log_probs[self.rank] = action.numpy(), float(logp)
-        for j, (vector,) in inbox.received.items():
-            if float(vector[-1]) != float(mine[-1]):
+        for j, (received,) in inbox.received.items():
+            if float(received[-1]) != float(mine[-1]):
                 raise CommunicationError(
                     f"rank {self.rank}, iteration {self.iteration}, env cycle {self.env.cycle}: robot {j}'s copy "
                     "of the world differs from this one (checksum of positions and velocities); every robot "
                     "must build the environment with the same --seed and library versions")
-            actions[j] = vector[:ppo.ACT_DIM].numpy()
+        return {j: received[:-1] for j, (received,) in inbox.received.items()}
+
+    def _share_policies(self) -> None:
+        theirs = self._exchange(torch.nn.utils.parameters_to_vector(self.actor.parameters()))
+        with torch.no_grad():
+            for j, vector in theirs.items():
+                torch.nn.utils.vector_to_parameters(vector, self.team[j].parameters())
+
+    def choose_actions(self, obs: np.ndarray):
+        if self.network is None:  # one process plays every predator with its one actor (centralized)
+            action, logp = self.actor.act(obs, self.generators[0])
+            return action.numpy(), logp.numpy()
+        if self.sync == "policies":
+            pairs = [self.team[j].act(obs[j], self.generators[j]) for j in range(self.n)]
+            return (torch.stack([a for a, _ in pairs]).numpy(), torch.stack([lp for _, lp in pairs]).numpy())
+        action, logp = self.actor.act(obs[self.rank], self.generators[self.rank])
+        actions = np.zeros((self.n, ppo.ACT_DIM), dtype=np.float32)
+        log_probs = np.zeros(self.n, dtype=np.float32)  # only this robot's own log-prob is ever used
+        actions[self.rank], log_probs[self.rank] = action.numpy(), float(logp)
+        for j, vector in self._exchange(action).items():
+            actions[j] = vector.numpy()
         return actions, log_probs
 
     def collect(self, episodes: int) -> ppo.Rollout:
+        if self.team is not None:
+            self._share_policies()
         rollout = ppo.collect(self.env, self.choose_actions, episodes)
         self.iteration += 1
         return rollout
@@ -105,6 +138,17 @@ class SharedWorld:
     def environment_bytes(self) -> int:
         """Bytes all robots sent for the shared world (each sends the same on the complete graph)."""
         return 0 if self.network is None else self.counter.summary(ENVIRONMENT)["bytes_sent"] * self.n
+
+    def state(self) -> dict:
+        return {"generators": [g.get_state() for g in self.generators], "iteration": self.iteration,
+                "counter": None if self.network is None else self.counter.state_dict()}
+
+    def load_state(self, state: dict) -> None:
+        for g, s in zip(self.generators, state["generators"]):
+            g.set_state(s)
+        self.iteration = state["iteration"]
+        if self.network is not None:
+            self.counter.load_state_dict(state["counter"])
 
 
 class ActorCritic(torch.nn.Module):
@@ -135,6 +179,9 @@ class MARLTask(Task):
                             "and centralized the epochs are --local-steps")
         g.add_argument("--critic-lr", type=float, default=None,
                        help="critic step size (default: the algorithm's; DSGT-PPO: 1e-5)")
+        g.add_argument("--world-sync", default="policies", choices=SYNC_MODES,
+                       help="keep the world copies identical by sharing the actors once per rollout (fast), or "
+                            "by exchanging actions every step (for machines whose floating point may differ)")
         g.add_argument("--log-every", type=int, default=1, help="evaluate (log a row) every this many iterations")
         g.add_argument("--watch", default=None, metavar="RUN_DIR",
                        help="no training: render one episode of RUN_DIR's saved policies to --video")
@@ -193,7 +240,7 @@ class MARLTask(Task):
         model = ActorCritic()
         env = PredatorPrey(seed=cfg["seed"], episode_steps=cfg["episode_steps"])
         world = SharedWorld(env, model.actor, rank, NUM_PREDATORS, cfg["seed"],
-                            network=None if centralized else default_network())
+                            network=None if centralized else default_network(), sync=cfg["world_sync"])
         per = rounds_per_iteration(cfg["algorithm"], self._epochs_from_cfg(cfg))
         lr = cfg["optimizer"]["lr"]
         groups = [{"params": list(model.actor.parameters()), "lr": lr},
@@ -223,16 +270,13 @@ class MARLTask(Task):
                     "environment_bytes": world.environment_bytes()}
 
         def save_state():
-            return {"generator": world.generator.get_state(), "episode_index": env.episode_index,
-                    "iteration": world.iteration, "env_steps": state["env_steps"], "batch": state["batch"],
-                    "returns": state["returns"], "counter": world.counter.state_dict() if world.network else None}
+            return {"world": world.state(), "episode_index": env.episode_index, "env_steps": state["env_steps"],
+                    "batch": state["batch"], "returns": state["returns"]}
 
         def load_state(s):
-            world.generator.set_state(s["generator"])
-            env.episode_index, world.iteration = s["episode_index"], s["iteration"]
+            world.load_state(s["world"])
+            env.episode_index = s["episode_index"]
             state.update(env_steps=s["env_steps"], batch=s["batch"], returns=s["returns"])
-            if world.network is not None:
-                world.counter.load_state_dict(s["counter"])
 
         describe = {"source": f"mpe2 simple_tag (paper scenario), seed {cfg['seed']}", "episodes": cfg["episodes"],
                     "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,

@@ -15,10 +15,10 @@ from cocol_dist.tasks.marl import MARLTask, SharedWorld, rounds_per_iteration, w
 from harness import run_group
 
 
-def _shared_world(rank, n, other_seed_on_rank2):
+def _shared_world(rank, n, other_seed_on_rank2, sync="policies"):
     env = PredatorPrey(seed=5 if (other_seed_on_rank2 and rank == 2) else 0)
     torch.manual_seed(100 + rank)  # every robot its own policy
-    world = SharedWorld(env, ppo.Actor(), rank, n, seed=0, network=default_network())
+    world = SharedWorld(env, ppo.Actor(), rank, n, seed=0, network=default_network(), sync=sync)
     digests = []
     for _ in range(3):
         rollout = world.collect(episodes=2)
@@ -26,19 +26,29 @@ def _shared_world(rank, n, other_seed_on_rank2):
     return digests, rollout.actions, world.environment_bytes()
 
 
-def test_world_copies_stay_identical_while_robots_act_on_their_own_policies():
-    results = run_group(_shared_world, 3, False, timeout=120)
+@pytest.mark.parametrize("sync", ["policies", "actions"])
+def test_world_copies_stay_identical_while_robots_act_on_their_own_policies(sync):
+    results = run_group(_shared_world, 3, False, sync, timeout=120)
     digests, actions, env_bytes = zip(*results)
     assert digests[0] == digests[1] == digests[2] and len(set(digests[0])) == 3  # 300 cycles, same world
     assert np.array_equal(actions[0], actions[1]) and np.array_equal(actions[1], actions[2])
     # each robot's column differs from the others: three policies really act
     assert not np.allclose(actions[0][:, :, 0], actions[0][:, :, 1])
-    # 300 cycles; per cycle each robot sends 2 messages of 5 actions + 1 checksum (float32) + header
-    assert env_bytes[0] == 3 * 300 * 2 * (6 * 4 + HEADER_BYTES)
+    if sync == "actions":  # 300 cycles; per cycle 2 messages of 5 actions + 1 checksum (float32) + header
+        assert env_bytes[0] == 3 * 300 * 2 * (6 * 4 + HEADER_BYTES)
+    else:  # 3 rollouts; per rollout 2 messages of the actor's 9,477 parameters + 1 checksum + header
+        assert env_bytes[0] == 3 * 3 * 2 * (9478 * 4 + HEADER_BYTES)
 
 
-def test_a_diverging_world_copy_stops_the_run_naming_the_robot():
-    errors = run_group(_shared_world, 3, True, timeout=120, expect_failure=True)
+def test_both_ways_of_sharing_the_world_give_the_same_rollouts():
+    policies = run_group(_shared_world, 3, False, "policies", timeout=120)
+    actions = run_group(_shared_world, 3, False, "actions", timeout=120)
+    assert policies[0][0] == actions[0][0] and np.array_equal(policies[0][1], actions[0][1])
+
+
+@pytest.mark.parametrize("sync", ["policies", "actions"])
+def test_a_diverging_world_copy_stops_the_run_naming_the_robot(sync):
+    errors = run_group(_shared_world, 3, True, sync, timeout=120, expect_failure=True)
     assert any("robot 2's copy of the world differs" in msg for _, msg in errors.values()), errors
     assert all(name in ("CommunicationError", "NeighborTimeout") for name, _ in errors.values())
 
