@@ -161,6 +161,13 @@ def write_markdown(args):
                               f"bandwidth to SSIM thresholds ({scenario} heterogeneity)")
         disconnected = {label: r.rows[-1].get("disconnected_rounds") for label, r in runs
                         if r.rows[-1].get("disconnected_rounds") is not None}
+        edges = [row["graph_edges"] for _, r in runs for row in r.rows if "graph_edges" in row]
+        cells = {label: row["thresholds"] for (label, _), row in
+                 zip(runs, report.threshold_table([r for _, r in runs], "ssim", SSIM_THRESHOLDS, True))}
+        ratios = [f"{c['threshold']:g}: {c['mb'] / d['mb']:.2f}" for c, d in
+                  zip(cells.get("cocol", []), cells.get("dinno", [])) if c["round"] is not None and d["round"]]
+        versus = (f"CoCoL's bytes over DiNNO's at the thresholds both reach: {', '.join(ratios)} "
+                  "(the paper: CoCoL saves 54.4-77.8 %, i.e. ratios 0.22-0.46)." if ratios else "")
         rel = lambda p: os.path.relpath(p, args.out)  # noqa: E731
         sections.append(f"""## {scenario} heterogeneity
 
@@ -173,12 +180,15 @@ Robot 0's map at the end of each run (centralized: its one model), with its SSIM
 Bandwidth to reach SSIM thresholds (mean over robots; the paper's Fig. 4):
 
 {thresholds}
+{versus}
+
 ![bandwidth to SSIM thresholds]({rel(bars)})
 ![ssim vs bytes]({rel(plots['ssim_vs_bytes'])})
 ![ssim vs rounds]({rel(plots['ssim_vs_rounds'])})
 ![validation loss vs rounds]({rel(plots['val_loss_vs_rounds'])})
 
-Rounds with a disconnected graph (of {args.rounds}): {disconnected.get('cocol', 'n/a')}.
+Rounds with a disconnected graph (of {args.rounds}): {disconnected.get('cocol', 'n/a')}; edges of the
+logged rounds' graphs: {min(edges) if edges else 'n/a'} to {max(edges) if edges else 'n/a'} (of 21 possible).
 Wall time per run (s): {', '.join(f'{label} {wall[(scenario, label)]:.0f}' for label, _ in runs)}.
 """)
     cmd = "python benchmarks/mapping.py " + " ".join(
