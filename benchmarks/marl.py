@@ -29,6 +29,7 @@ ADAM_BASED = {"cocol", "dinno", "centralized"}  # their lr is --adam-lr; DSGT/K-
 # experiment-spec §6: mean of the last 100 iterations' avg_ep_rews after 10M timesteps (2021 DiNNO runs)
 PAPER_FINAL = {"centralized": 444.8, "dinno": 423.6, "dsgt": 24.6}
 TAIL = 20  # iterations averaged for the "final reward" column
+SMOOTH = 20  # iterations in the moving average whose first crossing of a threshold is reported
 
 
 def command(alg, seed, args, out):
@@ -75,6 +76,28 @@ def main():
     write_markdown(args)
 
 
+def smoothed_crossings(runs, thresholds):
+    """Per algorithm: for each threshold, the env steps and learning MB at which each seed's reward,
+    averaged over the last SMOOTH iterations, first reaches it (the paper's smoothed curve), as the
+    mean over the seeds that reach it, with how many do."""
+    out = {}
+    for alg in dict.fromkeys(r.config["algorithm"] for r in runs):
+        seeds = [r for r in runs if r.config["algorithm"] == alg]
+        cells = []
+        for t in thresholds:
+            hits = []
+            for run in seeds:
+                rewards = np.array([row["reward_mean"] for row in run.rows])
+                smooth = np.convolve(rewards, np.ones(SMOOTH) / SMOOTH, mode="valid")  # smooth[i]: rows i..i+S-1
+                above = np.nonzero(smooth >= t)[0]
+                if above.size:
+                    row = run.rows[above[0] + SMOOTH - 1]
+                    hits.append((row["env_steps"], row["bytes"] / 1e6))
+            cells.append((hits, len(seeds)))
+        out[alg] = cells
+    return out
+
+
 def write_markdown(args):
     pictures = os.path.join(args.out, "marl")
     os.makedirs(pictures, exist_ok=True)
@@ -98,7 +121,19 @@ def write_markdown(args):
     start = float(np.mean([run.rows[0]["reward_mean"] for run in runs]))
     best = max(np.mean(v) for v in finals.values())
     thresholds = [round(start + q * (best - start), 1) for q in (0.25, 0.5, 0.75)]
-    table = report.markdown_table(runs, "reward", thresholds, True, band="auto")
+    crossings = smoothed_crossings(runs, thresholds)
+    header = "| algorithm | " + " | ".join(f"env steps to ≥ {t:g} | MB to ≥ {t:g} | seeds" for t in thresholds) + " |"
+    table_lines = [header, "|---|" + "---:|---:|---:|" * len(thresholds)]
+    for alg, cells in crossings.items():
+        parts = []
+        for hits, n in cells:
+            if hits:
+                parts += [f"{np.mean([h[0] for h in hits]):,.0f}", f"{np.mean([h[1] for h in hits]):.1f}",
+                          f"{len(hits)}/{n}"]
+            else:
+                parts += ["never", "–", f"0/{n}"]
+        table_lines.append(f"| {alg} | " + " | ".join(parts) + " |")
+    table = "\n".join(table_lines) + "\n"
     lines = []
     for alg in args.algorithms:
         if alg not in finals:
@@ -148,8 +183,10 @@ episodes); band: min..max over seeds.
 
 ## Bytes to reach reward thresholds
 
-Thresholds at 25/50/75 % of the way from the random policy's reward to the best final reward. Bytes are
-learning traffic only, summed over the three robots.
+Thresholds at 25/50/75 % of the way from the random policy's reward to the best final reward. A seed
+reaches a threshold when its reward averaged over {SMOOTH} consecutive iterations first does (the paper
+also smooths); the cells are the mean over the seeds that reach it. Bytes are learning traffic only,
+summed over the three robots (centralized: 0).
 
 {table}"""
     with open(os.path.join(args.out, "marl.md"), "w") as f:
