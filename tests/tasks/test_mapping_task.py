@@ -112,3 +112,13 @@ def test_ranks_that_build_different_graphs_are_stopped(tmp_path):
     argv = ["--rounds", "2", "--eval-every", "2", "--timeout", "10", "--out", str(tmp_path / "run")] + SMALL
     errors = run_group(_robot_with_own_radius, 4, argv, timeout=120, comm_timeout=10, expect_failure=True)
     assert any("disagree on the graph of round 0" in msg for _, msg in errors.values()), errors
+
+
+def test_a_resumed_run_repeats_the_uninterrupted_one(tmp_path):
+    argv = ["--backend", "sim", "--robots", "3", "--rounds", "6", "--eval-every", "2"] + SMALL
+    run(MappingTask(), argv + ["--out", str(tmp_path / "a")])
+    run(MappingTask(), argv + ["--out", str(tmp_path / "b"), "--checkpoint-every", "3"])
+    run(MappingTask(), argv + ["--out", str(tmp_path / "b"), "--checkpoint-every", "3", "--resume"])
+    keys = ("round", "ssim_mean", "val_loss_mean", "bytes", "disconnected_rounds", "consensus_error")
+    rows = [[{k: json.loads(line)[k] for k in keys} for line in open(tmp_path / d / "log.jsonl")] for d in "ab"]
+    assert rows[0] == rows[1] and len(rows[0]) == 4

@@ -100,3 +100,14 @@ def test_centralized_and_dsgt_count_rounds_per_rollout(tmp_path):
 def test_flags_the_example_refuses(argv, message):
     with pytest.raises(SystemExit, match=message):
         run(MARLTask(), argv + ["--no-progress"])
+
+
+def test_a_resumed_run_repeats_the_uninterrupted_one(tmp_path):
+    """Checkpoint at round 2, resume from it: the log is that of the run that never stopped."""
+    argv = ["--iterations", "4", "--episodes", "2", "--no-progress"]
+    run_group(_robot, 3, argv + ["--out", str(tmp_path / "a")], timeout=120)
+    run_group(_robot, 3, argv + ["--out", str(tmp_path / "b"), "--checkpoint-every", "2"], timeout=120)
+    run_group(_robot, 3, argv + ["--out", str(tmp_path / "b"), "--checkpoint-every", "2", "--resume"], timeout=120)
+    keys = ("round", "reward_mean", "bytes", "environment_bytes", "env_steps", "consensus_error")
+    rows = [[{k: json.loads(line)[k] for k in keys} for line in open(tmp_path / d / "log.jsonl")] for d in "ab"]
+    assert rows[0] == rows[1] and len(rows[0]) == 5
