@@ -199,8 +199,9 @@ Wall time per run (s): {', '.join(f'{label} {wall[(scenario, label)]:.0f}' for l
     text = f"""# Neural implicit mapping: seven robots, one occupancy map (paper Table II, Figs. 4-5)
 
 Produced by `{cmd}` on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}.
-Data: {data.get('source', '(no run finished yet)')}; plan {data.get('plan_shape')}, poses per robot
-{data.get('poses_per_robot')}; {data.get('validation_points')} validation points (100 scans from random free
+Data: {str(data.get('source', '(no run finished yet)')).split('; paths')[0]}, {data.get('plan_shape')} px,
+seven paths generated on it per scenario (poses per robot in the low scenario:
+{data.get('poses_per_robot')}); {data.get('validation_points')} validation points (100 scans from random free
 poses); evaluation grid {data.get('grid')} (every {data.get('grid_stride')}-th pixel). Each robot trains on its
 latest {data.get('window')} scans and moves {data.get('scans_per_round')} poses per round; batch
 {data.get('batch_size')} points per gradient; {args.rounds} rounds, evaluated every {args.eval_every}.
