@@ -143,6 +143,9 @@ def write_markdown(args):
         lines.append(f"| {alg} | {np.mean(values):.1f} | {min(values):.1f} … {max(values):.1f} | {len(values)} | "
                      f"{cfg['optimizer']['lr']:g} | {cfg['data']['rounds_per_iteration']} | "
                      f"{PAPER_FINAL.get(alg, '–')} | {np.mean(wall[alg]):.0f} |")
+    from cocol_dist.tasks.marl import watch
+    first = next(r for r in runs if r.config["algorithm"] == runs[0].config["algorithm"])
+    gif = watch(str(first.path), os.path.join(pictures, f"{first.config['algorithm']}-episode.gif"))
     iterations = args.iterations
     steps = runs[0].rows[-1]["env_steps"]
     cmd = "python benchmarks/marl.py " + " ".join(
@@ -180,6 +183,11 @@ episodes); band: min..max over seeds.
 ![reward vs env steps]({rel(plot_steps)})
 
 ![reward vs bytes]({rel(plot_bytes)})
+
+One episode of {first.config['algorithm']}'s final policies (seed {first.config['seed']}, mean actions; red: predators,
+green: the prey; `python examples/marl.py --watch RUN_DIR --video episode.gif`):
+
+![episode]({rel(gif)})
 
 ## Bytes to reach reward thresholds
 
