@@ -96,6 +96,7 @@ def test_centralized_and_dsgt_count_rounds_per_rollout(tmp_path):
     (["--rounds", "10"], "counts --iterations"),
     (["--backend", "sim", "--robots", "3"], "no --backend sim"),
     (["--algorithm", "cocol", "--epochs", "3"], "--epochs does not apply"),
+    (["--iterations", "0"], "--iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1"),
 ])
 def test_flags_the_example_refuses(argv, message):
     with pytest.raises(SystemExit, match=message):
@@ -111,3 +112,13 @@ def test_a_resumed_run_repeats_the_uninterrupted_one(tmp_path):
     keys = ("round", "reward_mean", "bytes", "environment_bytes", "env_steps", "consensus_error")
     rows = [[{k: json.loads(line)[k] for k in keys} for line in open(tmp_path / d / "log.jsonl")] for d in "ab"]
     assert rows[0] == rows[1] and len(rows[0]) == 5
+
+
+def test_a_team_of_other_than_three_predators_is_refused():
+    errors = run_group(_robot, 2, ["--iterations", "1", "--no-progress"], timeout=60, expect_failure=True)
+    assert all(name == "SystemExit" and "predator-prey has 3 predators" in msg for name, msg in errors.values())
+
+
+def test_watching_a_run_without_models_names_the_directory(tmp_path):
+    with pytest.raises(SystemExit, match="models holds no robot<i>.pt"):
+        run(MARLTask(), ["--watch", str(tmp_path), "--video", str(tmp_path / "x.gif")])
