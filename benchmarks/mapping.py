@@ -191,6 +191,10 @@ Rounds with a disconnected graph (of {args.rounds}): {disconnected.get('cocol', 
 logged rounds' graphs: {min(edges) if edges else 'n/a'} to {max(edges) if edges else 'n/a'} (of 21 possible).
 Wall time per run (s): {', '.join(f'{label} {wall[(scenario, label)]:.0f}' for label, _ in runs)}.
 """)
+    def versus_code(label):
+        return " / ".join(f"{_final(done[(sc, label)], 'ssim'):.3f}" if (sc, label) in done else "–"
+                          for sc in SCENARIOS)
+
     cmd = "python benchmarks/mapping.py " + " ".join(
         [f"--rounds {args.rounds}", f"--eval-every {args.eval_every}", f"--batch-size {args.batch_size}",
          f"--seed {args.seed}", f"--jobs {args.jobs}"])
@@ -213,9 +217,10 @@ absolute values are lower than the paper's and runs are not converged; the compa
 algorithms at equal rounds and bytes is the result.
 
 **CoCoL's setting.** The paper's text gives Adam with T = 5 local steps and μ = 1e-3 for this task; its
-code runs SGD with T = 1 and μ = 1e-4 (experiment-spec §4.9). Both are in the table: at our budget SGD at
-lr 1e-3 barely moves the map, while Adam with T = 5 learns it, so the text's setting is the default
-(`examples/mapping.py --algorithm cocol`).
+code runs SGD with T = 1 and μ = 1e-4 (experiment-spec §4.9). Both are in the table; final SSIM, low /
+high heterogeneity: text setting {versus_code('cocol')}, code setting
+{versus_code('cocol (code: SGD, T=1, μ=1e-4)')}. At lr 1e-3 plain SGD moves the map too little in a budget
+this size, so the text's setting is the default (`examples/mapping.py --algorithm cocol`).
 
 ## Table II analogue (final evaluation; mean over the 7 robots)
 
