@@ -162,9 +162,9 @@ the complete graph K3; every process steps its own identical copy of the world a
 their actions every step (environment traffic, not counted in `bytes`).
 
 **Budget.** {iterations} iterations = {steps:,} env cycles = {4 * steps:,} of the paper's timesteps per run,
-{100 * 4 * steps / 10_000_000:.0f} % of its 10M. At the paper's lr 3e-4 a policy barely leaves the random
-level in this many steps, so the Adam-based runs (CoCoL, DiNNO, centralized) use lr {args.adam_lr:g}
-here; DSGT keeps the paper's α = 1e-2 (actor) and 1e-5 (critic), K-GT γ = 1e-2. The paper's final
+{100 * 4 * steps / 10_000_000:.0f} % of its 10M. The paper's Adam lr 3e-4 was set for its 10M; to learn within
+this budget the Adam-based runs (CoCoL, DiNNO, centralized) use lr {args.adam_lr:g} here (`--adam-lr`);
+DSGT keeps the paper's α = 1e-2 (actor) and 1e-5 (critic), K-GT γ = 1e-2. The paper's final
 rewards (after 10M timesteps) are therefore far above ours; the ordering is what compares.
 
 ## Final reward (mean over the last {TAIL} iterations; mean and range over seeds)
