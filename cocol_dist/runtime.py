@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import datetime
 import os
+import time
 import socket
 
 import torch
@@ -105,9 +106,30 @@ def shutdown() -> None:
         try:
             if dist.get_world_size() > 1:
                 dist.barrier()
+                _all_left_barrier()
         except RuntimeError:  # a neighbour is already gone: leave anyway
             pass
         dist.destroy_process_group()
+
+
+_SHUTDOWN_KEY = "cocol_dist/left_barrier"
+_SHUTDOWN_POLL_S = 0.005
+
+
+def _all_left_barrier() -> None:
+    """Wait, through the rendezvous store, until every rank has returned from the final barrier: a
+    gloo barrier can return on one rank while another is still finishing it, and tearing the group
+    down then aborts that rank ("terminate called without an active exception"). A store that is
+    already gone means its host saw every rank arrive, so leaving is safe."""
+    store = dist.distributed_c10d._get_default_store()
+    n = dist.get_world_size()
+    deadline = time.monotonic() + timeout()
+    try:
+        store.add(_SHUTDOWN_KEY, 1)
+        while store.add(_SHUTDOWN_KEY, 0) < n and time.monotonic() < deadline:
+            time.sleep(_SHUTDOWN_POLL_S)
+    except (RuntimeError, OSError):
+        pass
 
 
 def barrier() -> None:
