@@ -279,7 +279,6 @@ class MappingTask(Task):
         """Topology, outputs written by rank 0, and the per-round hook shared by robot() and team()."""
         positions = _Positions(world.poses, cfg["window"], cfg["scans_per_round"])
         self._disk = _DiskSchedule(positions, world.radius)
-        self._world = world
         state = {"round": 0}
 
         def begin_round(k):

@@ -225,7 +225,8 @@ class MARLTask(Task):
             raise SystemExit("error: the MARL example counts --iterations (rollouts), not --rounds")
         if min(args.iterations, args.episodes, args.episode_steps, args.log_every) < 1 or (args.epochs or 1) < 1:
             raise SystemExit("error: --iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1")
-        per = rounds_per_iteration(args.algorithm, self.epochs(args))
+        args.epochs = self.epochs(args)  # resolved once; the run's config records it
+        per = rounds_per_iteration(args.algorithm, args.epochs)
         args.rounds = args.iterations * per
         if args.eval_every is None:
             args.eval_every = args.log_every * per
@@ -241,7 +242,7 @@ class MARLTask(Task):
         env = PredatorPrey(seed=cfg["seed"], episode_steps=cfg["episode_steps"])
         world = SharedWorld(env, model.actor, rank, NUM_PREDATORS, cfg["seed"],
                             network=None if centralized else default_network(), sync=cfg["world_sync"])
-        per = rounds_per_iteration(cfg["algorithm"], self._epochs_from_cfg(cfg))
+        per = rounds_per_iteration(cfg["algorithm"], cfg["epochs"])
         lr = cfg["optimizer"]["lr"]
         groups = [{"params": list(model.actor.parameters()), "lr": lr},
                   {"params": list(model.critic.parameters()),
@@ -280,16 +281,11 @@ class MARLTask(Task):
 
         describe = {"source": f"mpe2 simple_tag (paper scenario), seed {cfg['seed']}", "episodes": cfg["episodes"],
                     "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,
-                    "epochs": self._epochs_from_cfg(cfg), "actor_parameters": ppo.num_params(model.actor),
+                    "epochs": cfg["epochs"], "actor_parameters": ppo.num_params(model.actor),
                     "critic_parameters": ppo.num_params(model.critic)}
         return Robot(model=model, next_loss=next_loss, evaluate=lambda: {"reward": float(np.mean(state["returns"]))},
                      describe=describe, end_round=end_round, log_fields=log_fields, param_groups=groups,
                      state=save_state, load_state=load_state)
-
-    def _epochs_from_cfg(self, cfg) -> int:
-        if _epochs_are_local_steps(cfg["algorithm"]):
-            return cfg["optimizer"]["local_steps"]
-        return cfg["epochs"] or ppo.EPOCHS
 
 
 def load_actors(run_dir: str):
