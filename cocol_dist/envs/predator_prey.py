@@ -248,6 +248,15 @@ class PredatorPrey:
         """(4, 4) float64 [px, py, vx, vy] per agent: predators 0-2, then the prey."""
         return np.array([np.concatenate([a.state.p_pos, a.state.p_vel]) for a in self.world.agents])
 
+    def set_world_state(self, state) -> None:
+        """Place every agent: (4, 4) [px, py, vx, vy] rows as `world_state` returns them (landmarks stay)."""
+        state = np.asarray(state, dtype=np.float64)
+        if state.shape != (len(self.world.agents), 4):
+            raise ValueError(f"state must have shape ({len(self.world.agents)}, 4), got {state.shape}")
+        for agent, row in zip(self.world.agents, state):
+            agent.state.p_pos = row[:2].copy()
+            agent.state.p_vel = row[2:].copy()
+
     def state_digest(self) -> str:
         """SHA-256 of `world_state`'s bytes: equal across processes iff the states are bit-identical."""
         return hashlib.sha256(np.ascontiguousarray(self.world_state()).tobytes()).hexdigest()
