@@ -12,8 +12,10 @@ from typing import Callable, Dict, Iterable, Optional
 import psutil
 import torch
 
+from . import compression as comp
 from . import topology as topo
 from .algorithms import ALGORITHMS, Algorithm
+from .codec import MessageCodec
 from .network import ALGORITHM, MONITOR, HEADER_BYTES, ProcessGroupNetwork
 from .rounds import RoundPlanner, uniform_weights
 
@@ -48,6 +50,14 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         weights: mixing rule `graph -> N×N matrix`; Metropolis–Hastings by default.
         tracking_gradient: CoCoL only, "reuse" (default) or "fresh" (needs `step(closure)`).
         network: the exchange backend; the default process group's by default.
+        compression: how messages are encoded: a spec ("none", "fp16", "bf16", "qsgd:8", "topk:0.05",
+            "randk:0.1", "sign", "paper"; see `cocol_dist.compression`), a `Compressor`, or a mapping
+            {stream: spec} (streams: `cocol_dist.algorithms.ALGORITHMS[name].streams`).
+        error_feedback: keep public copies so that biased compression still converges exactly
+            (codec.py); default: on for every lossy compressor except "paper" (the reference ran without).
+        consensus_step: γ of the error-feedback mixing x_i + γ Σ_j w_ij (x̂_j − x̂_i); default 1 for
+            unbiased compressors, and a step that suits the compressor otherwise (docs/algorithms.md).
+        compression_seed: seeds the compressors' random choices (every rank must pass the same).
         **hyperparameters: the algorithm's own (e.g. local_steps, mu, rho, rho_scaling, outer_lr).
     """
 
@@ -55,6 +65,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                  inner: Optional[str] = None, inner_options: Optional[dict] = None,
                  reset_inner: Optional[bool] = None, weights: Optional[Callable] = None,
                  network: Optional[ProcessGroupNetwork] = None, tracking_gradient: Optional[str] = None,
+                 compression: comp.CompressionSpec = None, error_feedback: Optional[bool] = None,
+                 consensus_step: Optional[float] = None, compression_seed: int = 0,
                  **hyperparameters):
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {sorted(ALGORITHMS)}")
@@ -95,6 +107,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             raise TypeError(f"tracking_gradient applies to cocol only, not {algorithm!r}")
         self.algorithm: Algorithm = cls(self, **options)
         self.algorithm_name = algorithm
+        self._setup_compression(cls, compression, error_feedback, consensus_step, compression_seed)
         self.round, self.local_step, self.steps, self.gradient_evaluations = 0, 0, 0, 0
         self._closure = None
 
@@ -147,6 +160,43 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                 self._slices.append(slice(start, offset))
         self._params = params
         self._pointers = [p.data_ptr() for p in params]
+        self._tensor_sizes = tuple(per_robot)
+
+    def _setup_compression(self, cls, spec, error_feedback, consensus_step, seed) -> None:
+        compressors = comp.resolve(spec, cls.name, cls.streams)
+        lossless = all(c.lossless for c in compressors.values())
+        paper = isinstance(spec, str) and spec.strip().lower() == "paper"
+        self.error_feedback = (not lossless and not paper) if error_feedback is None else bool(error_feedback)
+        if consensus_step is None:
+            consensus_step = min(suggested_consensus_step(c) for c in compressors.values()) \
+                if self.error_feedback else 1.0
+        if not 0 < float(consensus_step) <= 1:
+            raise ValueError(f"consensus_step must be in (0, 1], got {consensus_step!r}")
+        if consensus_step != 1.0 and not self.error_feedback:
+            raise ValueError("consensus_step applies to error feedback only (error_feedback=True)")
+        if not isinstance(seed, int):
+            raise ValueError(f"compression_seed must be an integer, got {seed!r}")
+        sizes = self._tensor_sizes
+        self.compressors = {s: c.bind(self.flat.dtype, sizes) for s, c in compressors.items()}
+        self.consensus_step, self.compression_seed = float(consensus_step), seed
+        streams = " ".join(f"{s}={c.spec}" for s, c in self.compressors.items())
+        self.compression = streams
+        self._settings = (f"{cls.name} {streams} ef={int(self.error_feedback)} step={self.consensus_step:g} "
+                          f"seed={seed}")
+        self._codecs: Dict[tuple, MessageCodec] = {}
+
+    def _codec(self, names: tuple) -> MessageCodec:
+        codec = self._codecs.get(names)
+        if codec is None:
+            unknown = [n for n in names if n not in self.compressors]
+            if unknown:
+                raise RuntimeError(f"{self.algorithm_name} sent undeclared streams {unknown} (declare them in "
+                                   f"its `streams`)")
+            ranks = range(self.world_size) if self.stacked else [self.rank]
+            codec = self._codecs[names] = MessageCodec(
+                names, self.compressors, self.numel, self.flat.dtype, ranks, self.error_feedback,
+                self.consensus_step, self.compression_seed, self._settings)
+        return codec
 
     def _make_inner(self):
         if self.inner_name is None:
@@ -197,7 +247,10 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         return self.plan().degrees if self.stacked else self.plan().degree
 
     def exchange(self, vectors):
-        return self.network.exchange(vectors, self.plan(), self.counter, ALGORITHM, self.channel)
+        """One message to each neighbour with the named vectors {stream: tensor}; returns the Inbox."""
+        names = tuple(vectors)
+        return self.network.exchange(list(vectors.values()), self.plan(), self.counter, ALGORITHM, self.channel,
+                                     codec=self._codec(names))
 
     def fresh_gradient(self) -> torch.Tensor:
         if self._closure is None:
@@ -277,7 +330,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                "gradient_evaluations": self.gradient_evaluations, "numel": self.numel,
                "dtype": str(self.flat.dtype).replace("torch.", ""),
                "vectors_per_round": self.algorithm.vectors_per_round(),
-               "gradients_per_round": self.algorithm.gradients_per_round()}
+               "gradients_per_round": self.algorithm.gradients_per_round(),
+               "compression": self.compression, "error_feedback": self.error_feedback}
         out.update(self.counter.summary(ALGORITHM))
         last = self.round - 1
         out["bytes_sent_last_round"] = self.counter.bytes_sent_in_round(ALGORITHM, last)
@@ -310,6 +364,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             "options": {name: getattr(self.algorithm, name) for name in self.algorithm.options},  # informative
             "inner": None if self._inner is None else self._inner.state_dict(),
             "bytes": self.counter.state_dict(),
+            "compression": {"settings": self._settings,
+                            "codecs": {",".join(k): c.state_dict() for k, c in self._codecs.items()}},
         }
         return state
 
@@ -322,7 +378,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                     "numel": self.numel, "stacked": self.stacked}
         for key, mine in expected.items():
             if extra.get(key, False) != mine:
-                raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra[key]!r}, this optimizer "
+                raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra.get(key)!r}, this optimizer "
                                  f"has {key}={mine!r}")
         super().load_state_dict(state_dict)
         for k in ("round", "local_step", "steps", "gradient_evaluations"):
@@ -331,10 +387,29 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if self._inner is not None and extra["inner"] is not None:
             self._inner.load_state_dict(extra["inner"])
         self.counter.load_state_dict(extra["bytes"])
+        saved = extra.get("compression", {"settings": self._settings, "codecs": {}})
+        if saved["settings"] != self._settings:
+            raise ValueError(f"rank {self.rank}: checkpoint was saved with compression settings "
+                             f"[{saved['settings']}], this optimizer has [{self._settings}]")
+        self._codecs = {}
+        for key, state in saved["codecs"].items():
+            self._codec(tuple(key.split(","))).load_state_dict(state)
 
     def __repr__(self) -> str:
         return (f"DecentralizedOptimizer(algorithm={self.algorithm_name!r}, rank={self.rank}/{self.world_size}, "
                 f"numel={self.numel}, inner={self.inner_name!r}, round={self.round})")
 
 
-__all__ = ["DecentralizedOptimizer", "INNER_OPTIMIZERS", "HEADER_BYTES"]
+def suggested_consensus_step(compressor: comp.Compressor) -> float:
+    """γ for error feedback: 1 where C(x) is close to x, smaller the less of x a message carries
+    (measured on the least-squares and MNIST problems, docs/results/compression.md)."""
+    if isinstance(compressor, (comp.TopK, comp.RandK)):
+        return min(1.0, max(0.05, 2.0 * compressor.fraction))
+    if isinstance(compressor, comp.Sign):
+        return 0.5
+    if isinstance(compressor, comp.QSGD) and compressor.bits <= 4:
+        return 0.5
+    return 1.0
+
+
+__all__ = ["DecentralizedOptimizer", "INNER_OPTIMIZERS", "HEADER_BYTES", "suggested_consensus_step"]

@@ -7,7 +7,7 @@ graph's hash travels in each message header to catch ranks that built a differen
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Optional
+from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 import networkx as nx
@@ -27,6 +27,7 @@ class TeamPlan:
     adjacency: torch.Tensor   # (N, N) 0/1
     degrees: torch.Tensor     # (N, 1)
     graph_hash: int
+    rows: Tuple[Dict[int, float], ...] = ()  # robot i's weights {j: w_ij}, as `plan()` gives rank i
 
 
 def uniform_weights(graph: nx.Graph) -> np.ndarray:
@@ -73,6 +74,7 @@ class RoundPlanner:
             topo.check_graph(graph, self.world_size, round=round)
             matrix = None if self.weights is None else self.weights(graph)
             W = np.zeros((self.world_size, self.world_size))
+            rows = []
             for i in range(self.world_size):
                 if matrix is None:
                     row = topo.metropolis_row(graph, i)
@@ -80,11 +82,12 @@ class RoundPlanner:
                     row = self._row_from_matrix(matrix, tuple(sorted(graph.neighbors(i))), round, rank=i)
                 for j, w in row.items():
                     W[i, j] = w
+                rows.append(row)
             A = nx.to_numpy_array(graph, nodelist=range(self.world_size))
             plan = TeamPlan(round=round, weights=torch.tensor(W, dtype=dtype),
                             adjacency=torch.tensor(A, dtype=dtype),
                             degrees=torch.tensor(A.sum(1, keepdims=True), dtype=dtype),
-                            graph_hash=topo.graph_hash(graph))
+                            graph_hash=topo.graph_hash(graph), rows=tuple(rows))
             self._team_cache = cached = (key, plan)
         plan = cached[1]
         return plan if plan.round == round else dataclasses.replace(plan, round=round)

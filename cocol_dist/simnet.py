@@ -2,16 +2,17 @@
 
 Same algorithms, same byte accounting as the gloo backend: an exchange is `W @ X` (or `A @ X`) over the
 robots' stacked vectors, and every robot is charged exactly what its gloo process would hand to the wire
-(m·d·b payload plus one 64-byte header per message to each neighbour). It exists because 100 torch
+(the encoded payload plus one header per message to each neighbour). It exists because 100 torch
 processes do not fit a small machine, and because parameter sweeps want many robots cheaply.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Sequence
+from typing import List, Optional, Sequence
 
 import torch
 
+from .codec import MessageCodec, NonFiniteMessage, mix_row, neighbor_sum_row
 from .network import ALGORITHM, MONITOR, ByteCounter, HEADER_BYTES
 from .rounds import TeamPlan
 
@@ -25,7 +26,9 @@ class TeamCounter:
     def summary(self, purpose: str = ALGORITHM) -> dict:
         parts = [c.summary(purpose) for c in self.robots]
         out = {k: sum(p[k] for p in parts) for k in ("bytes_sent", "bytes_received", "payload_bytes_sent",
-                                                      "header_bytes_sent", "messages_sent")}
+                                                      "header_bytes_sent", "uncompressed_bytes_sent",
+                                                      "messages_sent")}
+        out["compression_ratio"] = out["uncompressed_bytes_sent"] / out["bytes_sent"] if out["bytes_sent"] else 1.0
         out["header_bytes_per_message"] = HEADER_BYTES
         out["communication_seconds"] = 0.0  # in-process: no wire
         out["bytes_sent_to"], out["bytes_received_from"] = {}, {}
@@ -44,6 +47,7 @@ class TeamCounter:
 
 @dataclass
 class TeamInbox:
+    """An uncompressed exchange of the whole team: the mixing is W @ X."""
     plan: TeamPlan
     own: List[torch.Tensor]
 
@@ -52,6 +56,32 @@ class TeamInbox:
 
     def neighbor_sum(self) -> List[torch.Tensor]:
         return [self.plan.adjacency @ v for v in self.own]
+
+
+@dataclass
+class CompressedTeamInbox:
+    """A compressed exchange of the whole team, mixed robot by robot with the very operations a gloo
+    rank performs (`codec.mix_row`), so both backends walk bit-identical trajectories."""
+    plan: TeamPlan
+    own: List[torch.Tensor]
+    heard: List[torch.Tensor]            # per stream, (N, d): what robot j's message means to its receivers
+    public: Optional[List[torch.Tensor]]  # per stream, (N, d) public copies (error feedback), else None
+    gamma: float
+
+    def _rows(self, one):
+        out = []
+        for k, own in enumerate(self.own):
+            rows = [one(i, own[i], {j: self.heard[k][j] for j in range(own.shape[0])},
+                        None if self.public is None else self.public[k][i]) for i in range(own.shape[0])]
+            out.append(torch.stack(rows).to(own.dtype))
+        return out
+
+    def mix(self) -> List[torch.Tensor]:
+        return self._rows(lambda i, own, got, pub: mix_row(i, self.plan.rows[i], own, got, pub, self.gamma))
+
+    def neighbor_sum(self) -> List[torch.Tensor]:
+        neighbors = [tuple(j for j in self.plan.rows[i] if j != i) for i in range(len(self.plan.rows))]
+        return self._rows(lambda i, own, got, pub: neighbor_sum_row(i, neighbors[i], own, got, pub, self.gamma))
 
 
 class SimNetwork:
@@ -68,19 +98,39 @@ class SimNetwork:
         return TeamCounter(self.world_size)
 
     def exchange(self, vectors: Sequence[torch.Tensor], plan: TeamPlan, counter: TeamCounter,
-                 purpose: str = ALGORITHM, channel: int = 0) -> TeamInbox:
+                 purpose: str = ALGORITHM, channel: int = 0, codec: Optional[MessageCodec] = None):
         n = self.world_size
         for v in vectors:
             if v.shape[0] != n:
                 raise ValueError(f"simulated exchange expects vectors stacked over {n} robots, got shape "
                                  f"{tuple(v.shape)}")
-        per_robot = sum(v[0].numel() for v in vectors) * vectors[0].element_size()
-        adjacency = plan.adjacency.tolist()
+        peers = [tuple(j for j in sorted(plan.rows[i]) if j != i) for i in range(n)]
+        if codec is None or codec.plain:
+            per_robot = sum(v[0].numel() for v in vectors) * vectors[0].element_size()
+            for i, c in enumerate(counter.robots):
+                bytes_to = {j: per_robot for j in peers[i]}
+                c.record(purpose, plan.round, bytes_to, bytes_to)
+            return TeamInbox(plan, list(vectors))
+        flat = [v.reshape(n, -1) for v in vectors]
+        _, bad = codec.encode(flat, plan.round)
+        if bad:
+            streams = [name for k, name in enumerate(codec.names) if bad >> k & 1]
+            raise NonFiniteMessage(f"simulated team, round {plan.round}: non-finite values in {streams} to be "
+                                   "sent (diverged, or a 16-bit cast overflowed)")
         for i, c in enumerate(counter.robots):
-            peers = [j for j in range(n) if adjacency[i][j]]
-            bytes_to = {j: per_robot for j in peers}
-            c.record(purpose, plan.round, bytes_to, bytes_to)
-        return TeamInbox(plan, list(vectors))
+            bytes_to = {j: codec.payload_bytes(codec.is_resync(i, j)) for j in peers[i]}
+            bytes_from = {j: codec.payload_bytes(codec.is_resync(j, i)) for j in peers[i]}
+            c.record(purpose, plan.round, bytes_to, bytes_from, raw=codec.raw_bytes())
+        codec.finish({i: peers[i] for i in range(n)})
+        if codec.public is not None:  # every receiver's copy of x̂_j is x̂_j itself
+            heard, public = codec.public, codec.public
+        else:
+            heard = [torch.stack([codec.decoded_own(i)[k] if not codec.compressors[k].lossless
+                                  else flat[k][i].detach().cpu() for i in range(n)]) for k in range(len(flat))]
+            public = None
+        own = [v.detach().cpu() for v in flat]
+        inbox = CompressedTeamInbox(plan, own, heard, public, codec.gamma)
+        return _StackedOnDevice(inbox, vectors)
 
     def gather(self, vector: torch.Tensor, counter: TeamCounter, round: int = -1, dst: int = 0,
                purpose: str = MONITOR, channel: int = 0) -> List[torch.Tensor]:
@@ -91,3 +141,17 @@ class SimNetwork:
                 c.record(purpose, round, {dst: nbytes}, {})
         counter.robots[dst].record(purpose, round, {}, {j: nbytes for j in range(self.world_size) if j != dst})
         return [row.clone() for row in vector]
+
+
+class _StackedOnDevice:
+    def __init__(self, inbox: CompressedTeamInbox, like: Sequence[torch.Tensor]):
+        self.inbox, self.like, self.plan = inbox, like, inbox.plan
+
+    def _home(self, values):
+        return [v.to(x.device).view(x.shape) for v, x in zip(values, self.like)]
+
+    def mix(self) -> List[torch.Tensor]:
+        return self._home(self.inbox.mix())
+
+    def neighbor_sum(self) -> List[torch.Tensor]:
+        return self._home(self.inbox.neighbor_sum())

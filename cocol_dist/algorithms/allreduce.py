@@ -19,9 +19,10 @@ class AllReduce(Algorithm):
     hyperparameters = {}
     default_inner = "adam"
     all_to_all = True
+    streams = ("grad",)
 
     def local_update(self, theta, grad):
-        (mean_grad,) = self.ctx.exchange([grad]).mix()
+        (mean_grad,) = self.ctx.exchange({"grad": grad}).mix()
         self.ctx.inner_step(mean_grad)
 
     def vectors_per_round(self):

@@ -10,7 +10,7 @@ A round is `steps_per_round()` calls to `step()`; the optimizer calls, in order,
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Dict, Optional, Protocol, Sequence, Union
+from typing import Callable, Dict, Mapping, Optional, Protocol, Union
 
 import torch
 
@@ -46,7 +46,7 @@ class RobotContext(Protocol):
     def hp(self, name: str) -> Number: ...
     def inner_step(self, direction: torch.Tensor) -> None: ...
     def reset_inner(self) -> None: ...
-    def exchange(self, vectors: Sequence[torch.Tensor]) -> Inbox: ...
+    def exchange(self, vectors: Mapping[str, torch.Tensor]) -> Inbox: ...
     def fresh_gradient(self) -> torch.Tensor: ...
     def degree(self) -> int: ...
 
@@ -62,6 +62,8 @@ class Algorithm:
     state_names: tuple = ()
     #: True for algorithms that average over every rank regardless of the topology
     all_to_all: bool = False
+    #: the named vectors it sends (each may get its own compressor): "theta" for parameter-like vectors
+    streams: tuple = ("theta",)
     #: extra options the constructor accepts (e.g. CoCoL's tracking_gradient)
     options: Dict[str, tuple] = {}
 

@@ -26,6 +26,7 @@ class CoCoL(Algorithm):
     default_inner = "adam"
     default_reset_inner = True  # the reference builds a new Adam every round
     state_names = ("y", "g_anchor", "anchor", "y_mixed")
+    streams = ("theta", "y")
     options = {"tracking_gradient": ("reuse", ("reuse", "fresh"))}
 
     def on_round_start(self, theta, grad):
@@ -44,7 +45,7 @@ class CoCoL(Algorithm):
         self.ctx.inner_step(direction)
 
     def on_round_end(self, theta):
-        theta_mixed, y_mixed = self.ctx.exchange([theta, self.y]).mix()
+        theta_mixed, y_mixed = self.ctx.exchange({"theta": theta, "y": self.y}).mix()
         theta.copy_(theta_mixed)
         if self.tracking_gradient == "reuse":
             self.y_mixed = y_mixed  # completed by the next round's first gradient

@@ -24,13 +24,14 @@ class DiNNO(Algorithm):
     }
     default_inner = "adam"
     default_reset_inner = True
+    streams = ("theta",)
     state_names = ("dual", "pull")  # pull = Σⱼ (θᵢᵏ + θⱼᵏ)/2, the midpoints the penalty pulls towards
 
     def rho_now(self):
         return self.ctx.hp("rho") * self.ctx.hp("rho_scaling") ** (self.ctx.round + 1)
 
     def on_round_start(self, theta, grad):
-        (neighbor_sum,) = self.ctx.exchange([theta]).neighbor_sum()
+        (neighbor_sum,) = self.ctx.exchange({"theta": theta}).neighbor_sum()
         degree = self.ctx.degree()
         if self.dual is None:
             self.dual = torch.zeros_like(theta)

@@ -15,12 +15,13 @@ class DSGD(Algorithm):
     name = "dsgd"
     hyperparameters = {"local_steps": positive_int("T, local steps between gossip rounds", 1)}
     default_inner = "sgd"
+    streams = ("theta",)
 
     def local_update(self, theta, grad):
         self.ctx.inner_step(grad)
 
     def on_round_end(self, theta):
-        (theta_mixed,) = self.ctx.exchange([theta]).mix()
+        (theta_mixed,) = self.ctx.exchange({"theta": theta}).mix()
         theta.copy_(theta_mixed)
 
     def vectors_per_round(self):

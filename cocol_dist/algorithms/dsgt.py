@@ -16,20 +16,21 @@ class DSGT(Algorithm):
     name = "dsgt"
     hyperparameters = {}
     default_inner = None  # the step is the plain x − α y
+    streams = ("y", "theta")
     state_names = ("y", "g_prev")
 
     def on_round_start(self, theta, grad):
         if self.y is None:
             self.y = clone(grad)
         else:
-            (self.y,) = self.ctx.exchange([self.y + grad - self.g_prev]).mix()
+            (self.y,) = self.ctx.exchange({"y": self.y + grad - self.g_prev}).mix()
         self.g_prev = clone(grad)
 
     def local_update(self, theta, grad):
         theta.sub_(self.ctx.hp("lr") * self.y)
 
     def on_round_end(self, theta):
-        (theta_mixed,) = self.ctx.exchange([theta]).mix()
+        (theta_mixed,) = self.ctx.exchange({"theta": theta}).mix()
         theta.copy_(theta_mixed)
 
     def vectors_per_round(self):

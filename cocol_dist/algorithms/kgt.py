@@ -23,6 +23,7 @@ class KGT(Algorithm):
         "outer_lr": positive("α, outer step size (alpha)", 1.0),
     }
     default_inner = "sgd"
+    streams = ("y", "theta")
     state_names = ("anchor", "correction")
 
     def on_round_start(self, theta, grad):
@@ -36,7 +37,8 @@ class KGT(Algorithm):
     def on_round_end(self, theta):
         step = self.steps_per_round() * self.ctx.hp("lr")
         y = (self.anchor - theta) / step
-        y_mixed, x_mixed = self.ctx.exchange([y, self.anchor - step * self.ctx.hp("outer_lr") * y]).mix()
+        y_mixed, x_mixed = self.ctx.exchange(
+            {"y": y, "theta": self.anchor - step * self.ctx.hp("outer_lr") * y}).mix()
         self.correction += y_mixed - y
         theta.copy_(x_mixed)
 
