@@ -293,17 +293,60 @@ def collect(env, choose_actions: ChooseActions, episodes: int = EPISODES_PER_ITE
                    [float(n_agents * r.sum()) for r in rewards], int(rewards.size))
 
 
+def collect_batched(env, choose_actions: ChooseActions, episodes: int = EPISODES_PER_ITERATION) -> Rollout:
+    """`collect` for N batched worlds (`BatchedPredatorPrey`): `episodes` episodes, N at a time.
+
+    `choose_actions(obs (N, 3, 12) tensor) -> (actions (N, 3, 5), log_probs (N, 3))`.  Episodes must be
+    a multiple of the env's `n_envs`; world w of the b-th batch is episode b * N + w of the rollout, so
+    the Rollout has the same layout as `collect`'s.
+    """
+    n = env.n_envs
+    if episodes < 1 or episodes % n:
+        raise ValueError(f"episodes must be a positive multiple of the {n} batched worlds, got {episodes}")
+    obs_l, act_l, logp_l, rew_l = [], [], [], []
+    for _ in range(episodes // n):
+        obs = env.reset()
+        ep_obs, ep_act, ep_logp, ep_rew = [], [], [], []
+        done = False
+        while not done:
+            actions, log_probs = choose_actions(obs)
+            actions = torch.as_tensor(actions, dtype=torch.float32)
+            log_probs = torch.as_tensor(log_probs, dtype=torch.float32)
+            if actions.shape != (n, obs.shape[1], ACT_DIM) or log_probs.shape != (n, obs.shape[1]):
+                raise ValueError(f"choose_actions must return actions ({n}, {obs.shape[1]}, {ACT_DIM}) and "
+                                 f"log_probs ({n}, {obs.shape[1]}), got {tuple(actions.shape)} and "
+                                 f"{tuple(log_probs.shape)}")
+            ep_obs.append(obs.cpu())
+            ep_act.append(actions)
+            ep_logp.append(log_probs)
+            obs, reward, info = env.step(actions)
+            ep_rew.append(reward.cpu())
+            done = info["done"]
+        # (T, N, ...) -> (N, T, ...): world w's episode is row w
+        obs_l.append(torch.stack(ep_obs, 1))
+        act_l.append(torch.stack(ep_act, 1))
+        logp_l.append(torch.stack(ep_logp, 1))
+        rew_l.append(torch.stack(ep_rew, 1))
+    rewards = torch.cat(rew_l).numpy()
+    n_agents = obs_l[0].shape[2]
+    return Rollout(torch.cat(obs_l).numpy(), torch.cat(act_l).numpy(), torch.cat(logp_l).numpy(), rewards,
+                   [float(n_agents * r.sum()) for r in rewards], int(rewards.size))
+
+
 def team_policy(actors: Actor | Sequence[Actor],
                 generator: torch.Generator | None = None) -> ChooseActions:
-    """choose_actions for a single process: one shared actor for all predators, or one each."""
-    def choose(obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """choose_actions for a single process: one shared actor for all predators, or one each.
+
+    Works for one world (obs (3, 12)) and for batched worlds (obs (N, 3, 12), numpy or tensor).
+    """
+    def choose(obs) -> tuple[np.ndarray, np.ndarray]:
         if isinstance(actors, Actor):
             action, logp = actors.act(obs, generator)
         else:
-            if len(actors) != obs.shape[0]:
-                raise ValueError(f"{len(actors)} actors for {obs.shape[0]} predators")
-            pairs = [a.act(o, generator) for a, o in zip(actors, obs)]
-            action = torch.stack([p[0] for p in pairs])
-            logp = torch.stack([p[1] for p in pairs])
+            if len(actors) != obs.shape[-2]:
+                raise ValueError(f"{len(actors)} actors for {obs.shape[-2]} predators")
+            pairs = [a.act(obs[..., i, :], generator) for i, a in enumerate(actors)]
+            action = torch.stack([p[0] for p in pairs], dim=-2)
+            logp = torch.stack([p[1] for p in pairs], dim=-1)
         return action.numpy(), logp.numpy()
     return choose

@@ -75,14 +75,17 @@ class SharedWorld:
     rollout): slower in lock step, but it needs no bit-identical floating point across machines.
     Either way the message carries a checksum of the sender's world, compared on receipt."""
 
-    def __init__(self, env, actor: ppo.Actor, rank: int, n: int, seed: int, network=None, sync: str = "policies"):
+    def __init__(self, env, actor: ppo.Actor, rank: int, n: int, seed: int, network=None, sync: str = "policies",
+                 team=None):
         if sync not in SYNC_MODES:
             raise ValueError(f"sync must be one of {SYNC_MODES}, got {sync!r}")
         self.env, self.actor, self.rank, self.n, self.sync = env, actor, rank, n, sync
         self.generators = [torch.Generator().manual_seed(seed * 1000 + j + 1) for j in range(n)]
         self.iteration = 0
         self.network = network
-        self.team = None
+        self.batched = hasattr(env, "n_envs")  # a BatchedPredatorPrey: N worlds per step
+        # team without a network: every robot's actor in this process (the simulated backend)
+        self.team = list(team) if team is not None else None
         if network is not None:
             self.counter = network.new_counter()
             self.planner = RoundPlanner(topo.complete(n), n, rank)
@@ -92,7 +95,7 @@ class SharedWorld:
     def fingerprint(self) -> float:
         if self.env.cycle is None:  # no episode started yet: the library's initial state is arbitrary
             return 0.0
-        return float(np.float32(self.env.world_state().sum()))
+        return float(np.float32(float(self.env.world_state().sum())))
 
     def _exchange(self, vector: torch.Tensor):
         """Send this robot's vector plus its world checksum to every other robot; their vectors by rank."""
@@ -113,25 +116,27 @@ class SharedWorld:
             for j, vector in theirs.items():
                 torch.nn.utils.vector_to_parameters(vector, self.team[j].parameters())
 
-    def choose_actions(self, obs: np.ndarray):
-        if self.network is None:  # one process plays every predator with its one actor (centralized)
+    def choose_actions(self, obs):
+        """Actions (3, 5) for obs (3, 12), or (N, 3, 5) for N batched worlds' obs (N, 3, 12)."""
+        if self.network is None and self.team is None:  # one actor plays every predator (centralized)
             action, logp = self.actor.act(obs, self.generators[0])
             return action.numpy(), logp.numpy()
-        if self.sync == "policies":
-            pairs = [self.team[j].act(obs[j], self.generators[j]) for j in range(self.n)]
-            return (torch.stack([a for a, _ in pairs]).numpy(), torch.stack([lp for _, lp in pairs]).numpy())
-        action, logp = self.actor.act(obs[self.rank], self.generators[self.rank])
-        actions = np.zeros((self.n, ppo.ACT_DIM), dtype=np.float32)
-        log_probs = np.zeros(self.n, dtype=np.float32)  # only this robot's own log-prob is ever used
-        actions[self.rank], log_probs[self.rank] = action.numpy(), float(logp)
+        if self.team is not None:  # every robot's policy evaluated here, robot j's noise from generator j
+            pairs = [self.team[j].act(obs[..., j, :], self.generators[j]) for j in range(self.n)]
+            return (torch.stack([a for a, _ in pairs], dim=-2).numpy(),
+                    torch.stack([lp for _, lp in pairs], dim=-1).numpy())
+        action, logp = self.actor.act(obs[..., self.rank, :], self.generators[self.rank])
+        actions = np.zeros(tuple(obs.shape[:-2]) + (self.n, ppo.ACT_DIM), dtype=np.float32)
+        log_probs = np.zeros(tuple(obs.shape[:-2]) + (self.n,), dtype=np.float32)  # only this robot's is used
+        actions[..., self.rank, :], log_probs[..., self.rank] = action.numpy(), logp.numpy()
         for j, vector in self._exchange(action).items():
-            actions[j] = vector.numpy()
+            actions[..., j, :] = vector.numpy().reshape(action.shape)
         return actions, log_probs
 
     def collect(self, episodes: int) -> ppo.Rollout:
-        if self.team is not None:
+        if self.team is not None and self.network is not None:
             self._share_policies()
-        rollout = ppo.collect(self.env, self.choose_actions, episodes)
+        rollout = (ppo.collect_batched if self.batched else ppo.collect)(self.env, self.choose_actions, episodes)
         self.iteration += 1
         return rollout
 
@@ -158,6 +163,10 @@ class ActorCritic(torch.nn.Module):
         super().__init__()
         self.actor, self.critic = ppo.Actor(), ppo.Critic()
 
+    def forward(self, batch: ppo.Batch) -> torch.Tensor:
+        """This robot's PPO loss on its batch (the simulated team calls it once per robot)."""
+        return ppo.ppo_loss(self.actor, self.critic, batch)
+
 
 class MARLTask(Task):
     """Predator-prey with decentralized PPO: three predator robots, one process each, learn to catch a
@@ -179,6 +188,10 @@ class MARLTask(Task):
                             "and centralized the epochs are --local-steps")
         g.add_argument("--critic-lr", type=float, default=None,
                        help="critic step size (default: the algorithm's; DSGT-PPO: 1e-5)")
+        g.add_argument("--envs", type=int, default=0,
+                       help="batched worlds per process (cocol_dist.envs.batched_predator_prey, a tensor port of the "
+                            "mpe2 dynamics): each rollout's --episodes run N at a time (a multiple of N). "
+                            "0: step one mpe2 world at a time. The paper's batch: --envs 14 (14 episodes per rollout)")
         g.add_argument("--world-sync", default="policies", choices=SYNC_MODES,
                        help="keep the world copies identical by sharing the actors once per rollout (fast), or "
                             "by exchanging actions every step (for machines whose floating point may differ)")
@@ -217,14 +230,24 @@ class MARLTask(Task):
     def configure(self, args):
         if args.watch:
             watch(args.watch, args.video or os.path.join(args.watch, "episode.gif"), seed=args.seed,
-                  episode_steps=args.episode_steps)
+                  episode_steps=args.episode_steps, envs=args.envs)
             raise SystemExit(0)
         if args.backend != "gloo":
-            raise SystemExit("error: the MARL example runs one process per predator (gloo); it has no --backend sim")
+            from ..envs.predator_prey import NUM_PREDATORS
+            if args.robots not in (None, NUM_PREDATORS):
+                raise SystemExit(f"error: predator-prey has {NUM_PREDATORS} predators: --backend sim needs --robots "
+                                 f"{NUM_PREDATORS}, got {args.robots}")
+            args.robots = NUM_PREDATORS
+            if args.sim_batching != "loop":
+                raise SystemExit("error: the MARL team evaluates its robots' PPO losses one after another "
+                                 "(--sim-batching loop)")
         if args.rounds is not None:
             raise SystemExit("error: the MARL example counts --iterations (rollouts), not --rounds")
         if min(args.iterations, args.episodes, args.episode_steps, args.log_every) < 1 or (args.epochs or 1) < 1:
             raise SystemExit("error: --iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1")
+        if args.envs < 0 or (args.envs and args.episodes % args.envs):
+            raise SystemExit(f"error: --episodes ({args.episodes}) must be a multiple of --envs ({args.envs}), "
+                             "and --envs >= 0")
         args.epochs = self.epochs(args)  # resolved once; the run's config records it
         per = rounds_per_iteration(args.algorithm, args.epochs)
         args.rounds = args.iterations * per
@@ -232,14 +255,14 @@ class MARLTask(Task):
             args.eval_every = args.log_every * per
 
     def robot(self, cfg, rank, n):
-        from ..envs.predator_prey import NUM_PREDATORS, PredatorPrey
+        from ..envs.predator_prey import NUM_PREDATORS
         centralized = cfg["algorithm"] == CENTRALIZED
         if not centralized and n != NUM_PREDATORS:
             raise SystemExit(f"error: predator-prey has {NUM_PREDATORS} predators: start "
                              f"{NUM_PREDATORS} processes (torchrun --nproc_per_node {NUM_PREDATORS}), got {n}")
         from ..optimizer import default_network
         model = ActorCritic()
-        env = PredatorPrey(seed=cfg["seed"], episode_steps=cfg["episode_steps"])
+        env = make_env(cfg)
         world = SharedWorld(env, model.actor, rank, NUM_PREDATORS, cfg["seed"],
                             network=None if centralized else default_network(), sync=cfg["world_sync"])
         per = rounds_per_iteration(cfg["algorithm"], cfg["epochs"])
@@ -279,13 +302,93 @@ class MARLTask(Task):
             env.episode_index = s["episode_index"]
             state.update(env_steps=s["env_steps"], batch=s["batch"], returns=s["returns"])
 
-        describe = {"source": f"mpe2 simple_tag (paper scenario), seed {cfg['seed']}", "episodes": cfg["episodes"],
+        describe = {"source": describe_env(cfg), "episodes": cfg["episodes"], "envs": cfg["envs"],
                     "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,
                     "epochs": cfg["epochs"], "actor_parameters": ppo.num_params(model.actor),
                     "critic_parameters": ppo.num_params(model.critic)}
         return Robot(model=model, next_loss=next_loss, evaluate=lambda: {"reward": float(np.mean(state["returns"]))},
                      describe=describe, end_round=end_round, log_fields=log_fields, param_groups=groups,
                      state=save_state, load_state=load_state)
+
+
+    def team(self, cfg, n, vectorize=False):
+        """The simulated backend: the three predators in one process, one shared world (no world exchange),
+        the same algorithms and byte accounting through the simulated network. Each robot acts with its
+        own actor and its own noise generator, as the gloo robots do."""
+        from ..team import StackedModel
+        template = ActorCritic()
+        model = StackedModel(template, n)
+        env = make_env(cfg)
+        actors, critics = [ppo.Actor() for _ in range(n)], [ppo.Critic() for _ in range(n)]
+        world = SharedWorld(env, template.actor, 0, n, cfg["seed"], team=actors)
+        per = rounds_per_iteration(cfg["algorithm"], cfg["epochs"])
+        lr = cfg["optimizer"]["lr"]
+        names = [name for name, _ in template.named_parameters()]
+        stacked = dict(zip(names, model.stacked))
+        groups = [{"params": [p for k, p in stacked.items() if k.startswith("actor.")], "lr": lr},
+                  {"params": [p for k, p in stacked.items() if k.startswith("critic.")],
+                   "lr": self.critic_lr(cfg["algorithm"], lr, cfg["critic_lr"])}]
+        state = {"env_steps": 0}
+
+        def sync_modules():
+            for i in range(n):
+                weights = model.robot_state_dict(i)
+                actors[i].load_state_dict({k[len("actor."):]: v for k, v in weights.items() if k.startswith("actor.")})
+                critics[i].load_state_dict({k[len("critic."):]: v for k, v in weights.items()
+                                            if k.startswith("critic.")})
+
+        def new_rollout():
+            sync_modules()
+            rollout = world.collect(cfg["episodes"])
+            state["env_steps"] += rollout.env_steps
+            state["returns"] = rollout.episode_returns
+            state["batches"] = [rollout.predator_batch(i, critics[i]) for i in range(n)]
+
+        new_rollout()
+
+        def end_round(k):
+            if (k + 1) % per == 0:
+                new_rollout()
+
+        def next_loss():
+            return model(state["batches"]).sum()  # robot i's PPO loss on its own batch, summed
+
+        def log_fields():
+            return {"iteration": world.iteration, "env_steps": state["env_steps"],
+                    "paper_timesteps": state["env_steps"] * ppo.AEC_STEPS_PER_CYCLE, "environment_bytes": 0}
+
+        def save_state():
+            return {"world": world.state(), "episode_index": env.episode_index, "env_steps": state["env_steps"],
+                    "batches": state["batches"], "returns": state["returns"]}
+
+        def load_state(s):
+            world.load_state(s["world"])
+            env.episode_index = s["episode_index"]
+            state.update(env_steps=s["env_steps"], batches=s["batches"], returns=s["returns"])
+
+        describe = {"source": describe_env(cfg) + "; simulated network, one shared world", "episodes": cfg["episodes"],
+                    "envs": cfg["envs"], "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,
+                    "epochs": cfg["epochs"], "actor_parameters": ppo.num_params(template.actor),
+                    "critic_parameters": ppo.num_params(template.critic)}
+        return Robot(model=model, next_loss=next_loss,
+                     evaluate=lambda: [{"reward": float(np.mean(state["returns"]))}] * n, describe=describe,
+                     save=lambda i: model.robot_state_dict(i), end_round=end_round, log_fields=log_fields,
+                     param_groups=groups, state=save_state, load_state=load_state)
+
+
+def make_env(cfg: dict):
+    """This process's world(s): `cfg["envs"]` batched tensor worlds, or one mpe2 world (envs 0)."""
+    if cfg.get("envs"):
+        from ..envs.batched_predator_prey import BatchedPredatorPrey
+        return BatchedPredatorPrey(cfg["envs"], seed=cfg["seed"], episode_steps=cfg["episode_steps"])
+    from ..envs.predator_prey import PredatorPrey
+    return PredatorPrey(seed=cfg["seed"], episode_steps=cfg["episode_steps"])
+
+
+def describe_env(cfg: dict) -> str:
+    if cfg.get("envs"):
+        return f"batched predator-prey (port of mpe2 simple_tag, paper scenario), {cfg['envs']} worlds, seed {cfg['seed']}"
+    return f"mpe2 simple_tag (paper scenario), seed {cfg['seed']}"
 
 
 def load_actors(run_dir: str):
@@ -308,16 +411,25 @@ def load_actors(run_dir: str):
     return actors
 
 
-def watch(run_dir: str, video: str, seed: int = 0, episode_steps: int = 50) -> str:
-    """Render one episode of a run's saved policies (mean actions) with the environment's renderer."""
-    from ..envs.predator_prey import record_episode
+def watch(run_dir: str, video: str, seed: int = 0, episode_steps: int = 50, envs: int = 0, world: int = 0) -> str:
+    """Render one episode of a run's saved policies (mean actions) with mpe2's renderer.
+
+    envs = 0: the episode runs in an mpe2 world; envs = N: in world `world` of N batched worlds (episode
+    index `world` of a run seeded `seed`, the same spawn as the mpe2 world's episode `world`)."""
     actors = load_actors(run_dir)
     team = actors if isinstance(actors, list) else [actors] * 3
 
-    def policy(obs):
+    def policy(obs):  # (..., 3, 12) -> (..., 3, 5)
         with torch.no_grad():
-            return np.stack([a(torch.as_tensor(o)).numpy() for a, o in zip(team, obs)])
+            obs = torch.as_tensor(obs)
+            return torch.stack([a(obs[..., i, :]) for i, a in enumerate(team)], dim=-2).numpy()
 
-    frames = record_episode(policy, video, seed=seed, episode_steps=episode_steps)
+    if envs:
+        from ..envs.batched_predator_prey import record_batched_episode
+        frames = record_batched_episode(policy, video, seed=seed, world=world, n_envs=envs,
+                                        episode_steps=episode_steps)
+    else:
+        from ..envs.predator_prey import record_episode
+        frames = record_episode(policy, video, seed=seed, episode_steps=episode_steps)
     print(f"[marl] wrote {video} ({frames} frames) from {run_dir}", flush=True)
     return video

@@ -246,3 +246,31 @@ def test_paper_ppo_beats_a_random_policy():
           f"last 20 it {np.mean(history[-20:]):.1f}, trained eval {trained:.1f}")
     assert trained > random + 8.0
     assert np.mean(history[-20:]) > np.mean(history[:20]) + 8.0
+
+
+# ---- batched worlds ------------------------------------------------------------------------------
+
+def test_collect_batched_replays_the_mpe2_rollout():
+    """Mean actions of one actor: 4 episodes in 2 batched worlds = the same 4 episodes stepped in mpe2."""
+    from cocol_dist.envs.batched_predator_prey import BatchedPredatorPrey
+    from cocol_dist.rl.ppo import collect_batched
+    actor = Actor()
+
+    def mean_policy(obs):
+        with torch.no_grad():
+            action = actor(torch.as_tensor(obs))
+        return action.numpy(), np.zeros(action.shape[:-1], dtype=np.float32)
+
+    seq = collect(PredatorPrey(seed=3), mean_policy, episodes=4)
+    bat = collect_batched(BatchedPredatorPrey(2, seed=3), mean_policy, episodes=4)
+    assert bat.obs.shape == seq.obs.shape == (4, EPISODE_STEPS, 3, 12) and bat.env_steps == seq.env_steps
+    np.testing.assert_allclose(bat.obs, seq.obs, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(bat.rewards, seq.rewards, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(bat.episode_returns, seq.episode_returns, atol=1e-5, rtol=0)
+    # sampled actions through team_policy: per-predator actors on (N, 3, 12), shapes of the batch
+    sampled = collect_batched(BatchedPredatorPrey(2, seed=3), team_policy([Actor() for _ in range(3)],
+                                                                           torch.Generator().manual_seed(0)), 2)
+    batch = sampled.predator_batch(1, Critic())
+    assert len(batch) == 2 * EPISODE_STEPS and sampled.log_probs.shape == (2, EPISODE_STEPS, 3)
+    with pytest.raises(ValueError, match="multiple of the 2 batched worlds"):
+        collect_batched(BatchedPredatorPrey(2, seed=3), mean_policy, episodes=3)
