@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import random
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional
@@ -35,6 +37,17 @@ from .simnet import SimNetwork
 
 CENTRALIZED = "centralized"
 TOPOLOGIES = ("ring", "complete", "random")
+USAGE_EXIT = 2  # exit code of every rank for bad input (flags, data, run directory), as argparse uses
+
+
+def launch_rank() -> int:
+    """This process's rank, also before the process group exists (torchrun's RANK; 0 without torchrun)."""
+    return runtime.rank() if runtime.is_initialized() else int(os.environ.get("RANK", "0") or 0)
+
+
+def launch_world_size() -> int:
+    """The number of gloo robots, also before the process group exists (torchrun's WORLD_SIZE)."""
+    return runtime.world_size() if runtime.is_initialized() else int(os.environ.get("WORLD_SIZE", "1") or 1)
 
 
 @dataclass
@@ -83,6 +96,12 @@ class Task:
         """Adjust or check the parsed flags before the run starts (e.g. derive --rounds from a task's
         own budget flag); raise SystemExit with a clear message for combinations the task refuses."""
 
+    def check(self, args: argparse.Namespace, n: int) -> List[str]:
+        """Check the flags against the team size n before any process group starts (no data loaded
+        yet): raise SystemExit("error: …") for what the task refuses, return warnings for rank 0 to
+        print (e.g. what a team of one means for the task's data split)."""
+        return []
+
     def topology(self, cfg: dict, n: int):
         """The graph or `round -> graph` schedule for a --topology in `topologies` (e.g. a disk graph
         of the robots' positions that moves with them)."""
@@ -101,9 +120,43 @@ class Task:
         raise NotImplementedError(f"the {self.name} task has no simulated-network version")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends "(default: X)" only where it informs: not to a flag whose help states its default
+    already, nor to one without a default value (None) or a switch (False)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """A parser for robot processes: a bad flag raises SystemExit("error: …") (one line, which `main`
+    prints on rank 0 only), and --help is printed by rank 0 only, not once per robot."""
+
+    def error(self, message):
+        raise SystemExit(f"error: {message} (see {self.prog} --help)")
+
+    def _print_message(self, message, file=None):
+        if launch_rank() == 0:
+            super()._print_message(message, file)
+
+
+def finite_float(text: str) -> float:
+    """argparse type of every float flag: a finite number (nan and inf are refused by name)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
 def build_parser(task: Task) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"{task.name}.py", description=(task.__doc__ or "").strip(),
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = ArgumentParser(prog=f"{task.name}.py", description=(task.__doc__ or "").strip(),
+                       formatter_class=HelpFormatter)
     g = p.add_argument_group("run (shared by all examples)")
     g.add_argument("--algorithm", default="cocol", choices=sorted(ALGORITHMS) + [CENTRALIZED],
                    help="decentralized algorithm, or 'centralized': one process trains on the pooled data")
@@ -155,6 +208,9 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     h.add_argument("--tracking-gradient", choices=["reuse", "fresh"],
                    help="CoCoL: reuse the first local gradient as ∇L(θᵏ⁺¹) (T grads/round) or draw a fresh one (T+1)")
     task.add_arguments(p.add_argument_group(f"{task.name}"))
+    for action in p._actions:  # every float flag, the task's and any added later, must be finite
+        if action.type is float:
+            action.type = finite_float
     return p
 
 
@@ -211,6 +267,73 @@ def describe_graph(graph) -> dict:
     graph = schedule(0)
     return {"nodes": graph.number_of_nodes(), "edges": sorted([sorted(e) for e in graph.edges()]),
             "algebraic_connectivity": topo.algebraic_connectivity(graph)}
+
+
+def team_size(args: argparse.Namespace) -> int:
+    """The team the flags ask for: --robots with --backend sim, else the gloo processes (torchrun's WORLD_SIZE)."""
+    return args.robots if args.backend != "gloo" else launch_world_size()
+
+
+def check_flags(task: Task, args: argparse.Namespace) -> List[str]:
+    """Every check that needs neither a process group nor data. Every rank runs it before the group
+    starts, so bad flags stop all robots at once, the same way. Raises SystemExit("error: …");
+    returns warnings (for rank 0 to print)."""
+    if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0 or (
+            args.threads is not None and args.threads < 1):
+        raise SystemExit("error: --rounds, --eval-every and --threads must be >= 1, --checkpoint-every >= 0")
+    if not args.timeout > 0:
+        raise SystemExit(f"error: --timeout must be > 0 seconds, got {args.timeout:g}")
+    centralized = args.algorithm == CENTRALIZED
+    if args.backend != "gloo":
+        if centralized:
+            raise SystemExit("error: --algorithm centralized runs as one process; it takes no --backend sim")
+        if not args.robots or args.robots < 1:
+            raise SystemExit("error: --backend sim needs --robots N (N >= 1)")
+    n = team_size(args)
+    if args.backend == "gloo":
+        if args.robots is not None and args.robots != n:
+            raise SystemExit(f"error: --robots {args.robots} but torchrun started {n} processes")
+        if centralized and n != 1:
+            raise SystemExit(f"error: --algorithm centralized runs as one process (got {n}); start it "
+                             "with python, not torchrun")
+    opt_cfg = optimizer_config(task, args)
+    lr_final = opt_cfg.get("lr_final")
+    if lr_final is not None and not lr_final > 0:
+        raise SystemExit(f"error: --lr-final must be > 0, got {lr_final:g}")
+    warnings = list(task.check(args, n) or [])
+    try:
+        _dry_run_optimizer(task, args, dict(opt_cfg), n)
+    except (ValueError, TypeError) as exc:  # the optimizer's and the topology's own argument errors
+        raise SystemExit(f"error: {exc}") from None
+    log = os.path.join(args.out, "log.jsonl") if args.out else None
+    if log and not args.resume and os.path.isfile(log) and os.path.getsize(log) > 0:
+        raise SystemExit(f"error: {log} already holds a run; choose another --out or pass --resume")
+    if n == 1 and not centralized:
+        start = (f"torchrun --nproc_per_node N examples/{task.name}.py" if args.backend == "gloo"
+                 else f"--backend sim --robots N")
+        warnings.insert(0, f"warning: a team of ONE robot: {args.algorithm} has no neighbour, sends 0 bytes and "
+                           f"trains a single model alone. For a team, start N robots ({start}); for the "
+                           f"pooled-data reference, pass --algorithm centralized")
+    return warnings
+
+
+def _dry_run_optimizer(task: Task, args: argparse.Namespace, opt_cfg: dict, n: int) -> None:
+    """Build the run's topology and optimizer for a stand-in model (one entry per robot, on a simulated
+    network of n robots), so that the optimizer's own argument checks (lr > 0, μ ≥ 0, local_steps ≥ 1,
+    and any option a newer optimizer adds) refuse a bad flag before any robot starts, with the same
+    message. A topology the task builds itself is stood in for by the complete graph."""
+    opt_cfg.pop("lr_final", None)
+    if args.algorithm == CENTRALIZED:
+        lr, steps = opt_cfg.get("lr"), opt_cfg.get("local_steps", 1)
+        if not isinstance(lr, (int, float)) or not lr > 0:
+            raise ValueError(f"lr must be a positive number, got {lr!r}")
+        if int(steps) != steps or steps < 1:
+            raise ValueError(f"--local-steps must be an integer >= 1, got {steps!r}")
+        return
+    graph = topo.complete(n) if args.topology in task.topologies else make_topology(args.topology, n, args.seed)
+    topology = topo.unreliable(graph, args.link_failure, args.seed) if args.link_failure else graph
+    DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(n, 1))], algorithm=args.algorithm, topology=topology,
+                           network=SimNetwork(n), **opt_cfg)
 
 
 class RunLog:
@@ -303,6 +426,19 @@ def consensus_error(vectors: List[torch.Tensor]) -> float:
     return float(rms / mean.norm().clamp_min(1e-30))
 
 
+def final_summary(row: dict, task: Task) -> str:
+    """The figures a run is for, from its last log row: the primary metric over the robots' final
+    models (mean and worst robot) and the megabytes all robots sent."""
+    primary = task.metrics[0]
+    values = row["robots"][primary]
+    worst = "min" if task.higher_is_better else "max"
+    metric = (f"{primary} {row[primary + '_mean']:.4f}" if len(values) == 1 else
+              f"{primary} mean {row[primary + '_mean']:.4f}, {worst} {row[f'{primary}_{worst}']:.4f} "
+              f"over {len(values)} robots")
+    return (f"round {row['round']}, {metric}; {row['bytes'] / 1e6:.2f} MB sent by all robots "
+            f"(+ {row['monitor_bytes'] / 1e6:.2f} MB of monitoring)")
+
+
 class Progress:
     def __init__(self, total: int, enabled: bool):
         self.bar = None
@@ -335,20 +471,22 @@ class Session:
     def __init__(self, task: Task, args: argparse.Namespace):
         self.task, self.args = task, args
         task.configure(args)
-        if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0 or (
-                args.threads is not None and args.threads < 1):
-            raise SystemExit("error: --rounds, --eval-every and --threads must be >= 1, --checkpoint-every >= 0")
+        self.warnings = check_flags(task, args)  # before the group starts: bad flags stop every rank at once
         self.opt_cfg = optimizer_config(task, args)
         self.centralized = args.algorithm == CENTRALIZED
         self.simulated = args.backend != "gloo"
         self._join_team()
+        if self.rank == 0:
+            for warning in self.warnings:
+                print(warning, file=sys.stderr, flush=True)
         self.cfg = {"task": task.name, **vars(args), "optimizer": dict(self.opt_cfg), "world_size": self.n,
                     "robots": self.n}
         seed_everything(args.seed)  # same seed on every rank: identical θ⁰ everywhere, as in the paper
-        self.robot = (task.team(self.cfg, self.n, vectorize=args.sim_batching == "vmap") if self.simulated
-                      else task.robot(self.cfg, self.rank, self.n))
+        self.robot = self._together(
+            lambda: task.team(self.cfg, self.n, vectorize=args.sim_batching == "vmap") if self.simulated
+            else task.robot(self.cfg, self.rank, self.n))
         self.model = self.robot.model
-        self._build_optimizer()
+        self._together(self._build_optimizer)
         self._describe()
         # every rank must name the same run directory: rank 0's clock decides
         stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(runtime.broadcast_int(int(time.time()))))
@@ -356,12 +494,10 @@ class Session:
         self.checkpoints = Checkpoints(self.out_dir, "team" if self.simulated else f"robot{self.rank}")
         self.round = self.steps = self.gradients = 0
         self.elapsed_before = 0.0
-        resume_offset = self._resume() if args.resume else None
+        resume_offset = self._together(self._resume) if args.resume else None
         self.log = self.progress = None
+        self._together(lambda: self._open_log(resume_offset))
         if self.rank == 0:
-            self.log = RunLog(self.out_dir, self.cfg, resume_offset)
-            if self.robot.write_files is not None:
-                self.robot.write_files(self.out_dir)
             self.progress = Progress(args.rounds, enabled=not args.no_progress)
             self.progress.update(self.round)
             print(f"[{task.name}] {args.algorithm}, {self.n} robot(s), {self.cfg['parameters']} parameters; data: "
@@ -369,24 +505,50 @@ class Session:
                   + (f"; resumed at round {self.round}" if self.round else ""), flush=True)
         self.start = time.perf_counter() - self.elapsed_before
 
+    def _open_log(self, resume_offset: Optional[int]) -> None:
+        if self.rank == 0:
+            self.log = RunLog(self.out_dir, self.cfg, resume_offset)
+            if self.robot.write_files is not None:
+                self.robot.write_files(self.out_dir)
+
+    def _together(self, step: Callable):
+        """Run a setup step on every rank and let all of them learn whether it failed anywhere. A
+        SystemExit("error: …") on some rank (missing data, a checkpoint of another run) stops every rank
+        with the message of the lowest failing rank: the team ends at once with one line, instead of the
+        others waiting for a robot that has left. Another exception is re-raised where it happened (with
+        its traceback); the other ranks stop with a line naming that rank."""
+        try:
+            result, message, error = step(), None, None
+        except SystemExit as exc:
+            if not isinstance(exc.code, str):
+                raise
+            result, message, error = None, exc.code, exc
+        except Exception as exc:
+            result, message, error = None, f"error: rank {self.rank} failed during setup: {type(exc).__name__}: " \
+                                           f"{str(exc).splitlines()[0] if str(exc) else ''}", exc
+        if self.simulated or self.n == 1:
+            if error is not None:
+                raise error
+            return result
+        first = runtime.allreduce_min_int(self.rank if error is not None else self.n)
+        if first == self.n:
+            return result
+        import torch.distributed as dist
+        box = [message]
+        dist.broadcast_object_list(box, src=first)
+        if self.rank == first and not isinstance(error, SystemExit):
+            raise error
+        raise SystemExit(box[0]) from None
+
     def _join_team(self):
-        args = self.args
+        args = self.args  # the team's size and kind were checked against the flags in check_flags
         if self.simulated:
-            if self.centralized:
-                raise SystemExit("error: --algorithm centralized runs as one process; it takes no --backend sim")
-            if not args.robots or args.robots < 1:
-                raise SystemExit("error: --backend sim needs --robots N (N >= 1)")
             self.rank, self.n = 0, args.robots
             if args.threads:
                 torch.set_num_threads(args.threads)
             return
         runtime.init(timeout=args.timeout, threads=args.threads or 1)
         self.rank, self.n = runtime.rank(), runtime.world_size()
-        if args.robots is not None and args.robots != self.n:
-            raise SystemExit(f"error: --robots {args.robots} but torchrun started {self.n} processes")
-        if self.centralized and self.n != 1:
-            raise SystemExit(f"error: --algorithm centralized runs as one process (got {self.n}); start it "
-                             "with python, not torchrun")
 
     def _build_optimizer(self):
         args, opt_cfg = self.args, dict(self.opt_cfg)
@@ -403,10 +565,10 @@ class Session:
                               else make_topology(args.topology, self.n, args.seed))
                 topology = self.graph if not args.link_failure else topo.unreliable(self.graph, args.link_failure,
                                                                                      args.seed)
-            except topo.TopologyError as exc:
+                self.opt = DecentralizedOptimizer(self._params(), algorithm=args.algorithm, topology=topology,
+                                                  network=SimNetwork(self.n) if self.simulated else None, **opt_cfg)
+            except (ValueError, TypeError) as exc:  # TopologyError, and the optimizer's own argument errors
                 raise SystemExit(f"error: {exc}") from None
-            self.opt = DecentralizedOptimizer(self._params(), algorithm=args.algorithm, topology=topology,
-                                              network=SimNetwork(self.n) if self.simulated else None, **opt_cfg)
         self.schedule = torch.optim.lr_scheduler.LambdaLR(self.opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))
         self.cfg["optimizer"]["lr_final"] = lr_final
 
@@ -492,6 +654,7 @@ class Session:
             row.update(self.robot.log_fields())
         row.update(summarize(rows))
         self.log.append(row)
+        self.last_row = row
         self.progress.show(row, task.metrics[0])
         reached = False
         if self.args.stop_at is not None:
@@ -552,14 +715,37 @@ class Session:
         if self.rank == 0:
             self.progress.close()
             self.log.close()
-            summary = {k: v for k, v in (self.opt.stats().items() if not self.centralized else [])
-                       if k in ("round", "bytes_sent", "gradient_evaluations")}
-            print(f"[{self.task.name}] done in {time.perf_counter() - self.start:.1f} s; this process: {summary}; "
-                  f"log: {self.log.path}", flush=True)
+            print(f"[{self.task.name}] done in {time.perf_counter() - self.start:.1f} s: "
+                  f"{final_summary(self.last_row, self.task)}; log: {self.log.path}", flush=True)
         if not self.simulated:
             runtime.shutdown()
 
 
 def run(task: Task, argv: Optional[List[str]] = None) -> str:
-    """Parse flags, train, log. Returns the run directory."""
+    """Parse flags, train, log. Returns the run directory. Bad input raises SystemExit("error: …")."""
     return Session(task, build_parser(task).parse_args(argv)).run()
+
+
+def main(task: Task, argv: Optional[List[str]] = None) -> str:
+    """Entry point of an example script: `run`, with its errors turned into exit codes.
+
+    Bad input (flags, checked before any process group starts; data, checkpoints and the run
+    directory, which every rank learns of together) prints one line on rank 0 only and ends every
+    rank with exit code 2, the usage error code. A fault during training (a neighbour that stops
+    answering, a wrong message, a non-finite value) prints one line on the robot it hit, naming its
+    rank and round, and exits 1. Anything else keeps its traceback."""
+    from .network import CommunicationError
+    try:
+        session = Session(task, build_parser(task).parse_args(argv))
+    except SystemExit as exc:
+        if not isinstance(exc.code, str):  # --help (0), a task's own exit code
+            raise
+        if launch_rank() == 0:
+            print(exc.code, file=sys.stderr, flush=True)
+        runtime.shutdown()  # after a setup error every rank is here: leave the group together
+        raise SystemExit(USAGE_EXIT) from None
+    try:
+        return session.run()
+    except (CommunicationError, FloatingPointError) as exc:
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+        raise SystemExit(1) from None

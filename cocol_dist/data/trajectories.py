@@ -5,26 +5,34 @@
   (world = normalised * (nx/2, ny/2)): :func:`load_waypoints`, :func:`save_waypoints`.
 * :func:`interpolate`: the paper's cubic ``interp1d`` over the waypoint index, ``points_per_segment``
   poses per waypoint interval; one lidar scan is taken at each pose.
-* :func:`generate_trajectories`: the paper's waypoints were placed by hand on a plan we do not have,
-  so loops are planned automatically on any plan in two scenarios:
+* :func:`generate_trajectories`: loops planned automatically on any plan (any size and aspect
+  ratio), one distinct loop per robot, in two scenarios:
 
-  - ``"low"`` heterogeneity: every robot tours the same global route through the building (a
-    travelling-salesman order of all rooms), starting at a different offset, in alternating
-    directions, and visiting a random ``visit_fraction`` of the rooms, so paths overlap heavily;
-  - ``"high"`` heterogeneity: the global route is cut into ``robots`` contiguous pieces and each
-    robot loops through its own piece only, so robots share little beyond corridors.
+  - ``"low"`` heterogeneity: viewpoints spread over the whole building (k-means centres of every
+    region's free space, one per (7% of the larger side)² of area); each viewpoint is one robot's
+    own, and each robot also visits a random ``visit_fraction`` of the others; its loop is a short
+    tour (Christofides, networkx) through its viewpoints, started near its part of the building (so
+    robots start spread out) and driven in alternating directions. Every robot crosses the whole
+    building; routes overlap heavily yet differ.
+  - ``"high"`` heterogeneity: the free space is split into ``robots`` connected parts of about
+    equal area (a balanced geodesic Voronoi partition: csgraph Dijkstra from the parts' seeds with
+    additive offsets); each robot tours finer viewpoints (every (6% of the side)²) of its own part
+    only, on a graph where leaving the part costs OUTSIDE_COST times more.
 
-  Inside a room a robot circles the room (four inset corners) rather than touching one point, so
-  every loop is a genuine loop and sees the whole room. Routes are shortest paths on a grid over
-  the free space eroded by ``clearance`` (a distance transform), weighted to prefer the middle of
-  corridors and doors. After spline interpolation every pose is checked to have density < 0.5 and
-  at least ``clearance / 2`` pixels to the nearest wall pixel; waypoints are added where it does
-  not (the check is a guarantee, not a hope: failure raises).
+  Routes are shortest paths on a grid over the free space eroded by ``clearance`` (a distance
+  transform), weighted to prefer the middle of corridors and doors, with every stretch that a
+  straight segment can replace replaced by it. After spline interpolation every pose is checked to
+  have density < 0.5, at least ``clearance / 2`` pixels to the nearest wall pixel and less than
+  ``clearance`` to the next pose (so no wall lies between two scans); waypoints are added where it
+  does not (the check is a guarantee, not a hope: failure raises).
 * :func:`path_overlap`: per robot, the fraction of its visited grid cells that another robot also
   visits (low > high; tests check it).
+* :func:`coverage`: the fraction of the free space each robot sees from its loop (line of sight
+  within a sight range), the team's union, and the share of each robot's view no one else has.
 
-Rooms come from ``FloorPlan.rooms`` for generated plans; for a plan loaded from a PNG they are the
-watershed regions of the distance transform of the free space.
+Regions ("rooms") come from ``FloorPlan.rooms`` for generated plans (corridors: watershed regions);
+for a plan loaded from a PNG they are the watershed regions of the distance transform of the free
+space (scikit-image).
 """
 
 from __future__ import annotations
@@ -58,6 +66,7 @@ __all__ = [
     "interpolate",
     "generate_trajectories",
     "path_overlap",
+    "coverage",
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -79,18 +88,34 @@ WAYPOINT_SPACING_FRACTION = 0.03
 PLANNER_CELLS = 180
 #: Edge cost factor 1 + WALL_COST * clearance / distance-to-wall: routes keep to the middle.
 WALL_COST = 2.0
-#: A room's loop passes through its safe corners pulled this fraction of the way to its centre.
-ROOM_LOOP_SCALE = 0.5
-#: Default fraction of the rooms each robot visits in the "low" scenario.
-LOW_VISIT_FRACTION = 0.5
+#: Default share of the building's viewpoints each robot visits in the "low" scenario (besides its own).
+LOW_VISIT_FRACTION = 0.25
+#: Viewpoint squares as a fraction of the larger side: "low" tours the building through coarse
+#: viewpoints, "high" covers each robot's part through finer ones.
+LOW_VIEWPOINT_FRACTION = 0.07
+HIGH_VIEWPOINT_FRACTION = 0.06
+#: Rounds of the balanced partition (seeds to cell centroids, offsets against excess area).
+PARTITION_ITERATIONS = 30
+#: Offset growth per round, in cell radii per unit of relative excess area.
+PARTITION_GAIN = 0.3
+#: In the "high" scenario a route's edges outside the robot's own part cost this many times more.
+OUTSIDE_COST = 20.0
 #: Watershed regions of a loaded plan are at least about this fraction of the larger side apart.
 REGION_SPACING_FRACTION = 0.08
 #: Times waypoints are added where the interpolated path loses clearance before giving up.
 MAX_REFINEMENTS = 12
-#: Tries at matching scans_per_robot (each lowers the starting waypoint count by the excess).
-SCAN_TARGET_ATTEMPTS = 6
+#: Tries at matching scans_per_robot (a bisection over the starting waypoint count).
+SCAN_TARGET_ATTEMPTS = 8
 #: Grid cell of path_overlap as a fraction of the larger image side.
 OVERLAP_CELL_FRACTION = 0.02
+#: coverage(): sight range as a fraction of the larger side (a quarter of the default lidar beam,
+#: where neighbouring beams of the paper's 20 are still 1.6% of the side apart), rays per sample,
+#: and grid squares along the larger side.
+COVERAGE_RANGE_FRACTION = 0.05
+COVERAGE_RAYS = 72
+COVERAGE_CELLS = 400
+#: coverage(): the path is sampled every this fraction of the sight range.
+COVERAGE_SAMPLE_FRACTION = 0.25
 
 _NUMBERED = re.compile(r"^([1-9][0-9]*)\.npy$")
 
@@ -249,16 +274,39 @@ class _Planner:
         self._dist = self._pred = None
         self._row: Dict[int, int] = {}
 
-    def solve(self, sources: Sequence[int]) -> None:
-        """Single-source shortest paths from every node in ``sources`` (one csgraph call)."""
+    def solve(self, sources: Sequence[int], graph=None) -> None:
+        """Single-source shortest paths from every node in ``sources`` (one csgraph call) on the
+        planner graph, or on ``graph`` (the same nodes, other edge costs)."""
         sources = sorted(set(int(s) for s in sources))
         self._dist, self._pred = csgraph.dijkstra(
-            self.graph, directed=False, indices=sources, return_predecessors=True
+            self.graph if graph is None else graph, directed=False, indices=sources, return_predecessors=True
         )
         self._row = {s: k for k, s in enumerate(sources)}
 
     def distance_between(self, a: int, b: int) -> float:
         return float(self._dist[self._row[a], b])
+
+    def clear_segments(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(S,) whether each straight segment between pixel (row, col) points keeps ``clearance``."""
+        length = np.hypot(*(ends - starts).T)
+        samples = int(np.ceil(length.max())) + 1 if len(length) else 1
+        t = np.linspace(0.0, 1.0, max(2, samples))
+        points = starts[:, None, :] + t[None, :, None] * (ends - starts)[:, None, :]
+        distance = ndimage.map_coordinates(self.distance, points.reshape(-1, 2).T, order=1, mode="nearest")
+        return distance.reshape(len(starts), -1).min(axis=1) >= self.clearance
+
+    def shortcut(self, nodes: Sequence[int]) -> np.ndarray:
+        """Pixel vertices of the route through ``nodes`` with every stretch that a straight segment
+        can replace (keeping the clearance) replaced by it: greedy, longest safe jump first."""
+        pix = self.node_pixel[np.asarray(nodes)].astype(np.float64)
+        keep, i, n = [0], 0, len(pix)
+        while i < n - 1:
+            ahead = np.arange(i + 1, n)
+            safe = self.clear_segments(np.repeat(pix[i:i + 1], len(ahead), axis=0), pix[ahead])
+            safe[0] = True  # neighbouring grid nodes are always joined
+            i = int(ahead[np.flatnonzero(safe)[-1]])
+            keep.append(i)
+        return pix[keep]
 
     def route(self, a: int, b: int) -> List[int]:
         """Node ids of the shortest route a -> b, both included."""
@@ -278,105 +326,146 @@ def _region_labels(plan: FloorPlan, planner: _Planner) -> np.ndarray:
     if plan.rooms:
         for k, (r0, c0, r1, c1) in enumerate(plan.rooms):
             labels[(rows >= r0) & (rows < r1) & (cols >= c0) & (cols < c1)] = k
+        unlabelled = planner.usable & (labels < 0)  # corridors and doors: regions of their own
+        labels[unlabelled] = len(plan.rooms) + _watershed(plan, planner, unlabelled)[unlabelled]
     else:
-        from skimage.feature import peak_local_max
-        from skimage.segmentation import watershed
-
-        mask = np.zeros(planner.grid_shape, dtype=bool)
-        cells = planner.node_cell[planner.usable]
-        mask[cells[:, 0], cells[:, 1]] = True
-        coarse_distance = np.where(mask, planner.distance[:: planner.step, :: planner.step], 0.0)
-        spacing = max(1, int(round(REGION_SPACING_FRACTION * max(plan.shape) / planner.step)))
-        peaks = peak_local_max(coarse_distance, min_distance=spacing, labels=mask.astype(int))
-        markers = np.zeros(planner.grid_shape, dtype=int)
-        markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
-        regions = watershed(-coarse_distance, markers, mask=mask) - 1
-        labels = regions[planner.node_cell[:, 0], planner.node_cell[:, 1]]
+        labels = _watershed(plan, planner, planner.usable)
     labels[~planner.usable] = -1
     return labels
 
 
-def _room_goals(planner: _Planner, labels: np.ndarray) -> List[List[int]]:
-    """Per region (with usable nodes), the planner nodes of its loop: up to four inset corners."""
-    goals = []
-    for region in range(labels.max() + 1):
-        nodes = np.flatnonzero(labels == region)
-        if nodes.size == 0:
-            continue
-        pix = planner.node_pixel[nodes].astype(np.float64)
-        centre = pix.mean(axis=0)
-        loop: List[int] = []
-        for direction in ((-1, -1), (-1, 1), (1, 1), (1, -1)):  # cyclic order around the centre
-            extreme = pix[np.argmax((pix - centre) @ np.array(direction))]
-            target = centre + ROOM_LOOP_SCALE * (extreme - centre)
-            node = int(nodes[np.argmin(np.sum((pix - target) ** 2, axis=1))])
-            if node not in loop:
-                loop.append(node)
-        goals.append(loop)
-    return goals
+def _watershed(plan: FloorPlan, planner: _Planner, nodes: np.ndarray) -> np.ndarray:
+    """Watershed regions (ids from 0) of the distance transform over the planner nodes in ``nodes``."""
+    from skimage.feature import peak_local_max
+    from skimage.segmentation import watershed
+
+    mask = np.zeros(planner.grid_shape, dtype=bool)
+    cells = planner.node_cell[nodes]
+    mask[cells[:, 0], cells[:, 1]] = True
+    coarse_distance = np.where(mask, planner.distance[:: planner.step, :: planner.step], 0.0)
+    spacing = max(1, int(round(REGION_SPACING_FRACTION * max(plan.shape) / planner.step)))
+    peaks = peak_local_max(coarse_distance, min_distance=spacing, labels=mask.astype(int))
+    markers = np.zeros(planner.grid_shape, dtype=int)
+    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+    regions = watershed(-coarse_distance, markers, mask=mask) - 1
+    return regions[planner.node_cell[:, 0], planner.node_cell[:, 1]]
 
 
-def _tsp_order(planner: _Planner, anchors: List[int]) -> List[int]:
-    """Indices into anchors in a short tour order (Christofides on route lengths)."""
-    n = len(anchors)
+def _voronoi(planner: _Planner, seeds: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Index into ``seeds`` of every planner node's nearest seed by route length plus the seed's offset
+    (an additively weighted geodesic Voronoi partition; -1 where unreachable). Each cell is connected:
+    a node's shortest route from its seed runs through nodes of the same cell."""
+    n, k = planner.graph.shape[0], len(seeds)
+    virtual = sparse.csr_matrix(
+        (np.maximum(offsets, 0.0) + 1e-6, (np.arange(k), np.asarray(seeds) + k)), shape=(k + n, k + n)
+    )
+    graph = sparse.block_diag([sparse.csr_matrix((k, k)), planner.graph], format="csr") + virtual
+    _, _, sources = csgraph.dijkstra(
+        graph, directed=False, indices=np.arange(k), return_predecessors=True, min_only=True
+    )
+    return np.where(sources[k:] >= 0, sources[k:], -1)
+
+
+def _partition(planner: _Planner, robots: int, rng: np.random.Generator) -> np.ndarray:
+    """Cell (0 .. robots-1) of every usable planner node: ``robots`` connected parts of the free space
+    of about equal area, compact in route length (-1 off the usable free space).
+
+    Seeds start far apart (farthest-point sampling in route length from a random node); then, in
+    PARTITION_ITERATIONS rounds, each seed moves to its cell's node nearest the cell's centroid and
+    the additive offset of each seed grows with its cell's excess area, which balances the areas.
+    """
+    usable = np.flatnonzero(planner.usable)
+    if len(usable) < robots:
+        raise ValueError(f"generate_trajectories: the free space is too small for {robots} robots")
+    seeds = [int(rng.choice(usable))]
+    nearest = csgraph.dijkstra(planner.graph, directed=False, indices=seeds[0])
+    for _ in range(1, robots):
+        seeds.append(int(usable[np.argmax(nearest[usable])]))
+        nearest = np.minimum(nearest, csgraph.dijkstra(planner.graph, directed=False, indices=seeds[-1]))
+    seeds = np.array(seeds)
+    target = len(usable) / robots
+    scale = planner.step * np.sqrt(target)  # a cell's radius, in route length
+    offsets = np.zeros(robots)
+    best, best_spread = None, np.inf
+    for _ in range(PARTITION_ITERATIONS):
+        cell = _voronoi(planner, seeds, offsets)
+        sizes = np.bincount(cell[usable][cell[usable] >= 0], minlength=robots)
+        spread = sizes.max() / max(sizes.min(), 1)
+        if spread < best_spread:
+            best, best_spread = cell, spread
+        pix = planner.node_pixel.astype(np.float64)
+        for i in range(robots):
+            members = np.flatnonzero(cell == i)
+            if members.size:
+                centre = pix[members].mean(axis=0)
+                seeds[i] = members[np.argmin(np.sum((pix[members] - centre) ** 2, axis=1))]
+        offsets += PARTITION_GAIN * scale * (sizes / target - 1.0)
+        offsets -= offsets.min()
+    best = best.copy()
+    best[~planner.usable] = -1
+    return best
+
+
+def _viewpoints(
+    planner: _Planner, nodes: np.ndarray, labels: np.ndarray, spacing: float, rng: np.random.Generator
+) -> np.ndarray:
+    """Planner nodes a loop must pass to see all of ``nodes``: in every region that ``nodes`` meet,
+    k-means centres (scipy ``kmeans2``) of its nodes, one per ``spacing``² pixels of area (at least
+    one), each moved to the region's node nearest it."""
+    from scipy.cluster.vq import kmeans2
+
+    out = []
+    for region in np.unique(labels[nodes]):
+        members = nodes[labels[nodes] == region]
+        pix = planner.node_pixel[members].astype(np.float64)
+        k = int(min(len(members), max(1, round(len(members) * planner.step ** 2 / spacing ** 2))))
+        if k == 1:
+            centres = pix.mean(axis=0, keepdims=True)
+        else:
+            try:
+                centres, _ = kmeans2(pix, k, minit="++", rng=rng)
+            except TypeError:  # scipy < 1.15
+                centres, _ = kmeans2(pix, k, minit="++", seed=rng)
+        nearest = np.argmin(((pix[None, :, :] - centres[:, None, :]) ** 2).sum(axis=2), axis=1)
+        out.extend(members[np.unique(nearest)])
+    return np.array(sorted(set(int(v) for v in out)))
+
+
+def _tour(distance: np.ndarray) -> List[int]:
+    """Short closed tour (Christofides) through points with the symmetric route-length matrix."""
+    n = len(distance)
     if n <= 3:
         return list(range(n))
     graph = nx.Graph()
-    for i in range(n):
-        for j in range(i + 1, n):
-            graph.add_edge(i, j, weight=planner.distance_between(anchors[i], anchors[j]))
-    cycle = nx.approximation.christofides(graph, weight="weight")[:-1]
-    # Start after the longest leg (usually the walk back along the corridors), so that contiguous
-    # pieces of the order are contiguous in space.
-    legs = [graph[a][b]["weight"] for a, b in zip(cycle, cycle[1:] + cycle[:1])]
-    start = (int(np.argmax(legs)) + 1) % n
-    return cycle[start:] + cycle[:start]
+    graph.add_weighted_edges_from((i, j, distance[i, j]) for i in range(n) for j in range(i + 1, n))
+    return nx.approximation.christofides(graph, weight="weight")[:-1]
 
 
-def _assign_regions(
-    order: List[int], robots: int, scenario: str, visit_fraction: float, rng: np.random.Generator
-) -> List[List[int]]:
-    """Per robot, the regions it visits, in visiting order."""
-    n = len(order)
-    if scenario == "high":
-        if n >= robots:
-            bounds = np.round(np.linspace(0, n, robots + 1)).astype(int)
-            return [order[bounds[i]: bounds[i + 1]] for i in range(robots)]
-        return [[order[(i * n) // robots]] for i in range(robots)]
-    plans = []
-    for i in range(robots):
-        offset = (i * n) // robots
-        rotated = order[offset:] + order[:offset]
-        keep = rng.random(n) < visit_fraction
-        if keep.sum() < min(2, n):
-            keep[rng.choice(n, size=min(2, n), replace=False)] = True
-        plans.append([r for r, k in zip(rotated, keep) if k])
-    for region in order:  # every room is mapped by someone
-        if not any(region in p for p in plans):
-            i = int(np.argmin([len(p) for p in plans]))
-            offset = (i * n) // robots
-            rotated = order[offset:] + order[:offset]
-            visit = set(plans[i]) | {region}
-            plans[i] = [r for r in rotated if r in visit]
-    return plans
+def _loop_route(planner: _Planner, points: np.ndarray, graph, start_near: Optional[np.ndarray] = None) -> np.ndarray:
+    """Pixel (row, col) vertices of a closed route through ``points``: a short tour on ``graph``,
+    starting at the point nearest ``start_near`` (pixel (row, col)) if given, each leg the shortest
+    route with its straight stretches shortcut (viewpoints stay vertices)."""
+    points = np.asarray(points)
+    if len(points) < 2:
+        raise ValueError("generate_trajectories: a loop needs at least two distinct points")
+    planner.solve(points, graph)
+    distance = np.stack([[planner.distance_between(a, b) for b in points] for a in points])
+    order = _tour(distance)
+    tour = [int(points[k]) for k in order]
+    if start_near is not None:
+        start = int(np.argmin(np.sum((planner.node_pixel[tour] - start_near) ** 2, axis=1)))
+        tour = tour[start:] + tour[:start]
+    vertices = [planner.node_pixel[tour[0]].astype(np.float64)[None, :]]
+    for a, b in zip(tour, tour[1:] + tour[:1]):
+        vertices.append(planner.shortcut(planner.route(a, b))[1:])
+    return np.concatenate(vertices)
 
 
-def _loop_nodes(planner: _Planner, goals: List[List[int]], regions: List[int]) -> List[int]:
-    """Closed route through the regions' loops: enter each at the corner nearest the previous goal."""
-    sequence: List[int] = []
-    for region in regions:
-        loop = goals[region]
-        if sequence:
-            start = int(np.argmin([planner.distance_between(sequence[-1], g) for g in loop]))
-            loop = loop[start:] + loop[:start]
-        sequence += loop
-    sequence = [g for k, g in enumerate(sequence) if k == 0 or g != sequence[k - 1]]
-    if len(sequence) > 1 and sequence[-1] == sequence[0]:
-        sequence.pop()
-    nodes = [sequence[0]]
-    for a, b in zip(sequence, sequence[1:] + sequence[:1]):
-        nodes += planner.route(a, b)[1:]
-    return nodes
+def _confined_graph(planner: _Planner, inside: np.ndarray):
+    """The planner graph with edges that leave ``inside`` (a node mask) OUTSIDE_COST times as long."""
+    coo = planner.graph.tocoo()
+    factor = np.where(inside[coo.row] & inside[coo.col], 1.0, OUTSIDE_COST)
+    return sparse.csr_matrix((coo.data * factor, (coo.row, coo.col)), shape=planner.graph.shape)
 
 
 def _waypoints_from_route(
@@ -385,14 +474,18 @@ def _waypoints_from_route(
     points_per_segment: int,
     is_safe,
 ) -> np.ndarray:
-    """Closed world-coordinate waypoints, ``intervals(route length)`` equal arc-length intervals
-    to start with, refined until every interpolated pose passes ``is_safe``."""
+    """Closed world-coordinate waypoints along the polyline ``route_xy``, refined until every
+    interpolated pose passes ``is_safe``. To start with: every vertex, and each edge split evenly
+    into pieces no longer than length / ``intervals(route length)``."""
     seg = np.hypot(*np.diff(route_xy, axis=0).T)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
     length = arc[-1]
     if length <= 0:
         raise RuntimeError("generate_trajectories: a robot's loop has zero length")
-    params = np.linspace(0.0, length, max(MIN_WAYPOINTS, int(intervals(length))) + 1)
+    piece = length / max(MIN_WAYPOINTS, int(intervals(length)))
+    params = np.unique(np.concatenate(
+        [np.linspace(a, b, int(np.ceil((b - a) / piece - 1e-9)) + 1) for a, b in zip(arc[:-1], arc[1:]) if b > a]
+    ))
     for _ in range(MAX_REFINEMENTS + 1):
         points = np.stack([np.interp(params, arc, route_xy[:, 0]), np.interp(params, arc, route_xy[:, 1])], axis=1)
         points[-1] = points[0]
@@ -403,6 +496,9 @@ def _waypoints_from_route(
         k = len(points)
         u = np.linspace(0.0, k - 1, points_per_segment * (k - 1))[bad]
         segments = np.unique(np.minimum(np.floor(u).astype(int), k - 2))
+        # split the bad intervals and their neighbours, so that neighbouring intervals never differ by
+        # more than a factor of two (uneven spacing makes the index-parameterised spline overshoot)
+        segments = np.unique(np.clip(np.concatenate([segments - 1, segments, segments + 1]), 0, k - 2))
         params = np.unique(np.concatenate([params, 0.5 * (params[segments] + params[segments + 1])]))
     raise RuntimeError(
         f"generate_trajectories: interpolated loop still leaves the clearance margin after "
@@ -411,18 +507,23 @@ def _waypoints_from_route(
 
 
 def _waypoints_for_scans(route_xy, scans: int, points_per_segment: int, is_safe) -> np.ndarray:
-    """Waypoints whose interpolation has close to ``scans`` poses: the refinement adds waypoints at
-    tight corners, so start from fewer and keep the attempt closest to the target."""
+    """Waypoints whose interpolation has close to ``scans`` poses. The refinement adds waypoints at
+    tight corners, so the starting count is found by bisection (the final count grows with it) and
+    the attempt closest to the target is kept."""
     target = max(MIN_WAYPOINTS, int(round(scans / points_per_segment)))
-    start, best = target, None
+    low, high, best = MIN_WAYPOINTS, target, None
     for _ in range(SCAN_TARGET_ATTEMPTS):
+        start = (low + high) // 2 if best is not None else target
         points = _waypoints_from_route(route_xy, lambda length: start, points_per_segment, is_safe)
         excess = len(points) - 1 - target
         if best is None or abs(excess) < abs(len(best) - 1 - target):
             best = points
-        if excess <= 0 or start <= MIN_WAYPOINTS:
+        if excess == 0 or high - low <= 1:
             break
-        start = max(MIN_WAYPOINTS, start - excess)
+        if excess > 0:
+            high = start
+        else:
+            low = start
     return best
 
 
@@ -438,24 +539,25 @@ def generate_trajectories(
     visit_fraction: float = LOW_VISIT_FRACTION,
     scans_per_robot: Optional[int] = None,
 ) -> List[np.ndarray]:
-    """Closed-loop waypoints (K, 2), normalised to [-1, 1], for each robot (see the module docstring).
+    """Closed-loop waypoints (K, 2), normalised to [-1, 1], one distinct loop per robot (see the module
+    docstring for the two scenarios).
 
     ``clearance`` (px, default 1% of the larger side, at least 3) is the wall distance routes are
     planned with; interpolated poses keep at least half of it and have density < 0.5.
     ``waypoint_spacing`` (world px, default 3% of the larger side) sets K, hence the number of scans
     ``points_per_segment * (K - 1)``; waypoints are added near tight corners. ``scans_per_robot``
     instead chooses K per robot so that each robot gets close to that many scans (the paper: 2430;
-    typically within a few percent), at the cost of a pose step that depends on the loop length. ``seed`` drives the
-    "low" scenario's room subsets; the "high" scenario is determined by the plan. Every room with
-    a free spot ``clearance`` from the walls, reachable from the main free space, is visited by at
-    least one robot in either scenario.
+    typically within a few percent), at the cost of a pose step that depends on the loop length.
+    ``visit_fraction`` is the share of the building's viewpoints each robot visits in the "low"
+    scenario beyond its own. ``seed`` drives the partition's first seed and the "low" subsets; the
+    result is deterministic per (plan, arguments).
     """
     if scenario not in SCENARIOS:
         raise ValueError(f"generate_trajectories: scenario must be one of {SCENARIOS}, got {scenario!r}")
     if robots < 1:
         raise ValueError(f"generate_trajectories: robots must be >= 1, got {robots}")
-    if not 0.0 < visit_fraction <= 1.0:
-        raise ValueError(f"generate_trajectories: visit_fraction must be in (0, 1], got {visit_fraction}")
+    if not 0.0 <= visit_fraction <= 1.0:
+        raise ValueError(f"generate_trajectories: visit_fraction must be in [0, 1], got {visit_fraction}")
     if not isinstance(plan, FloorPlan):
         plan = FloorPlan(np.asarray(plan, dtype=np.float64))
     shape = plan.shape
@@ -466,37 +568,51 @@ def generate_trajectories(
 
     planner = _Planner(plan.occupancy, clearance)
     labels = _region_labels(plan, planner)
-    goals = _room_goals(planner, labels)
-    if not goals:
-        raise ValueError("generate_trajectories: the plan has no room reachable with this clearance")
-    anchors = [loop[0] for loop in goals]
-    planner.solve([g for loop in goals for g in loop])
-    order = _tsp_order(planner, anchors)
-    assignment = _assign_regions(order, robots, scenario, visit_fraction, rng)
-    for i, regions in enumerate(assignment):  # a loop needs two distinct goals
-        while len({g for r in regions for g in goals[r]}) < 2 and len(regions) < len(order):
-            nxt = order[(order.index(regions[-1]) + 1) % len(order)]
-            regions.append(nxt)
-        if len({g for r in regions for g in goals[r]}) < 2:
+    cells = _partition(planner, robots, rng)
+    usable = np.flatnonzero(planner.usable)
+    routes: List[np.ndarray] = []
+    if scenario == "low":
+        points = _viewpoints(planner, usable, labels, LOW_VIEWPOINT_FRACTION * side, rng)
+        if len(points) < 2:
             raise ValueError("generate_trajectories: the plan's free space is too small for a loop")
+        own = rng.permutation(len(points))  # every viewpoint is some robot's own: the team sees it all
+        for i in range(robots):
+            visit = rng.random(len(points)) < visit_fraction
+            visit[own[i::robots]] = True
+            if visit.sum() < 2:
+                visit[rng.choice(np.flatnonzero(~visit), 2 - int(visit.sum()), replace=False)] = True
+            centre = planner.node_pixel[cells == i].mean(axis=0)  # robots start spread out
+            route = _loop_route(planner, points[visit], planner.graph, start_near=centre)
+            routes.append(route[::-1] if i % 2 else route)
+    else:
+        for i in range(robots):
+            members = np.flatnonzero(cells == i)
+            points = _viewpoints(planner, members, labels, HIGH_VIEWPOINT_FRACTION * side, rng)
+            if len(points) < 2:  # a tiny cell: its two mutually farthest nodes
+                if len(members) < 2:
+                    raise ValueError(f"generate_trajectories: the free space is too small for {robots} robots")
+                pix = planner.node_pixel[members]
+                far = members[np.argmax(np.sum((pix - pix[0]) ** 2, axis=1))]
+                points = np.array([members[np.argmax(np.sum((pix - planner.node_pixel[far]) ** 2, axis=1))], far])
+            routes.append(_loop_route(planner, points, _confined_graph(planner, cells == i)))
 
-    initial = lambda length: int(np.ceil(length / spacing))  # noqa: E731
     density = density_function(plan.occupancy)
     margin = INTERPOLATED_CLEARANCE_FRACTION * clearance
 
     def is_safe(poses: np.ndarray) -> np.ndarray:
+        """Free, ``margin`` from every wall pixel, and closer than 2 * margin to the next pose, so
+        the straight line between two consecutive scans stays clear of walls too."""
         rc = world_to_pixel(poses, shape)
         wall_distance = ndimage.map_coordinates(planner.distance, rc.T, order=1, mode="nearest")
-        return (density.at(poses) < 0.5) & (wall_distance >= margin)
+        step = np.hypot(*(np.roll(poses, -1, axis=0) - poses).T)
+        return (density.at(poses) < 0.5) & (wall_distance >= margin) & (step < 2.0 * margin)
 
     out = []
-    for i, regions in enumerate(assignment):
-        nodes = _loop_nodes(planner, goals, regions)
-        route = pixel_to_world(planner.node_pixel[nodes], shape)
-        if scenario == "low" and i % 2 == 1:
-            route = route[::-1]
+    for vertices in routes:
+        route = pixel_to_world(vertices, shape)
         if scans_per_robot is None:
-            waypoints = _waypoints_from_route(route, initial, points_per_segment, is_safe)
+            waypoints = _waypoints_from_route(route, lambda length: int(np.ceil(length / spacing)),
+                                              points_per_segment, is_safe)
         else:
             waypoints = _waypoints_for_scans(route, scans_per_robot, points_per_segment, is_safe)
         out.append(world_to_normalized(waypoints, shape))
@@ -529,3 +645,66 @@ def path_overlap(paths: Sequence[np.ndarray], shape: Sequence[int], cell_size: O
     all_cells, multiplicity = np.unique(np.concatenate(visited), return_counts=True)
     shared = all_cells[multiplicity >= 2]
     return np.array([np.isin(cells, shared).mean() for cells in visited])
+
+
+# ----------------------------------------------------------------------------------------------
+# Coverage metric
+
+
+def coverage(
+    paths: Sequence[np.ndarray],
+    occupancy,
+    sight_range: Optional[float] = None,
+    rays: int = COVERAGE_RAYS,
+    cell: Optional[int] = None,
+) -> Dict[str, np.ndarray]:
+    """How much of the free space each robot sees from its path, and the team together.
+
+    ``paths`` are normalised (K, 2) arrays (waypoints or interpolated poses), read as closed
+    polylines and sampled every COVERAGE_SAMPLE_FRACTION of the sight range. From each sample, ``rays`` rays run up to ``sight_range``
+    pixels (default COVERAGE_RANGE_FRACTION of the larger side) or to the first wall; the polygon they
+    span (filled with PIL's ``ImageDraw.polygon``) is what the robot sees there. The free space is counted on
+    a grid of ``cell``-pixel squares (default: about 400 along the larger side); a square holding
+    any wall pixel is a wall. Returns
+    ``robot`` (N,): the fraction of the free space robot i sees;
+    ``team``: the fraction some robot sees;
+    ``exclusive`` (N,): the fraction of what robot i sees that no other robot sees.
+    """
+    from PIL import Image, ImageDraw
+    from skimage.measure import block_reduce
+
+    occ = np.asarray(occupancy.occupancy if isinstance(occupancy, FloorPlan) else occupancy)
+    shape = occ.shape
+    cell = max(1, int(round(max(shape) / COVERAGE_CELLS))) if cell is None else int(cell)
+    sight = COVERAGE_RANGE_FRACTION * max(shape) if sight_range is None else float(sight_range)
+    wall = block_reduce(occ >= 0.5, (cell, cell), np.max, cval=True)
+    free = ~wall
+    angles = np.linspace(-np.pi, np.pi, rays, endpoint=False)
+    directions = np.stack([np.sin(angles), np.cos(angles)], axis=1)  # (row, col) per unit length
+    t = np.arange(0.0, sight / cell + 1e-9, 0.5)  # half-cell steps along a ray, in cells
+    every = max(1.0, COVERAGE_SAMPLE_FRACTION * sight / cell)  # path samples, in cells
+    seen = []
+    for path in paths:
+        rc = world_to_pixel(normalized_to_world(np.asarray(path, dtype=np.float64), shape), shape) / cell
+        rc = np.vstack([rc, rc[:1]])
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(rc, axis=0).T))])
+        s = np.arange(0.0, arc[-1] + 1e-9, every)
+        samples = np.stack([np.interp(s, arc, rc[:, 0]), np.interp(s, arc, rc[:, 1])], axis=1)
+        points = samples[:, None, None, :] + t[None, None, :, None] * directions[None, :, None, :]
+        r = np.clip(np.rint(points[..., 0]).astype(int), 0, wall.shape[0] - 1)
+        c = np.clip(np.rint(points[..., 1]).astype(int), 0, wall.shape[1] - 1)
+        blocked = wall[r, c]  # (samples, rays, steps)
+        reach = np.where(blocked.any(axis=2), np.argmax(blocked, axis=2), len(t) - 1)
+        ends = points[np.arange(len(samples))[:, None], np.arange(rays)[None, :], reach]  # (samples, rays, 2)
+        canvas = Image.new("1", (wall.shape[1], wall.shape[0]))
+        draw = ImageDraw.Draw(canvas)
+        for outline in ends:
+            draw.polygon([(float(c), float(r)) for r, c in outline], fill=1, outline=1)
+        seen.append(np.asarray(canvas, dtype=bool) & free)
+    count = np.sum(seen, axis=0)
+    total = max(int(free.sum()), 1)
+    return {
+        "robot": np.array([m.sum() / total for m in seen]),
+        "team": float((count > 0).sum() / total),
+        "exclusive": np.array([(m & (count == 1)).sum() / max(int(m.sum()), 1) for m in seen]),
+    }
