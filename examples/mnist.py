@@ -5,9 +5,10 @@
     python examples/mnist.py --help                           # every flag, with its default
 
 Writes the run directory (config.json, log.jsonl, models/); `cocol-dist report RUN...` plots runs.
+Bad flags end every robot with one line (from rank 0) and exit code 2.
 """
-from cocol_dist.runner import run
+from cocol_dist.runner import main
 from cocol_dist.tasks.mnist import MNISTTask
 
 if __name__ == "__main__":
-    run(MNISTTask())
+    main(MNISTTask())

@@ -1,5 +1,6 @@
 """Faults: a robot killed mid-run and restarted by torchrun, resume, bad checkpoints, NaN, lossy links."""
 import json
+import re
 import os
 import subprocess
 import sys
@@ -190,3 +191,158 @@ def test_non_finite_training_loss_stops_with_rank_and_round(mnist_dir, tmp_path)
             "--rounds", "3", "--out", str(tmp_path / "x"), "--lr", "1e30", "--inner", "sgd"]
     with pytest.raises(FloatingPointError, match=r"rank 0, round \d+: (training loss is|non-finite values)"):
         runner.run(MNISTTask(), argv)
+
+
+# -- setup failures stop the whole team at once ---------------------------------------------------------
+
+def _mnist_robot(rank, n, argvs):
+    return runner.run(MNISTTask(), argvs[rank])
+
+
+def test_a_setup_error_on_one_robot_stops_every_robot_at_once_with_its_message(mnist_dir, tmp_path):
+    """Robot 1 alone lacks its data (its machine's --data-dir is wrong): before, robots 0 and 2 went on and
+    waited for it until the timeout; now every robot stops at once with robot 1's line."""
+    base = ["--split", "iid", "--rounds", "2", "--no-progress", "--out", str(tmp_path / "r")]
+    argvs = [base + ["--data-dir", mnist_dir if r != 1 else str(tmp_path / "nowhere")] for r in range(3)]
+    t0 = time.monotonic()
+    errors = run_group(_mnist_robot, 3, argvs, timeout=120, comm_timeout=60, expect_failure=True)
+    assert time.monotonic() - t0 < 45  # far below the 60 s a waiting robot would need to give up
+    assert sorted(errors) == [0, 1, 2]
+    for name, msg in errors.values():
+        assert name == "SystemExit" and msg.startswith(f"error: no MNIST files in {tmp_path / 'nowhere'}"), msg
+
+
+def test_a_failed_required_download_on_rank_0_does_not_leave_the_others_waiting(tmp_path, monkeypatch):
+    """--download: rank 0 downloads while the others wait in a barrier. When the download failed, rank 0
+    left without reaching it, and the others waited out the timeout."""
+    from cocol_dist.data import mnist as data
+
+    def offline(cache, *args, **kwargs):  # what download() raises without internet (all mirrors fail)
+        raise data.MNISTError(f"could not download {data.TRAIN_IMAGES} into {cache}: https://…: [Errno -3] "
+                              "Temporary failure in name resolution (needs internet; offline, pass --data-dir …)")
+    monkeypatch.setattr(data, "download", offline)
+    monkeypatch.setenv("COCOL_DIST_DATA", str(tmp_path / "cache"))
+    argv = ["--split", "iid", "--rounds", "2", "--no-progress", "--out", str(tmp_path / "r"), "--download"]
+    t0 = time.monotonic()
+    errors = run_group(_mnist_robot, 3, [argv] * 3, timeout=120, comm_timeout=60, expect_failure=True)
+    assert time.monotonic() - t0 < 45
+    assert sorted(errors) == [0, 1, 2]
+    for name, msg in errors.values():
+        assert name == "SystemExit" and msg.startswith("error: could not download"), msg
+
+
+# -- messages that are not what the receiver expects (real gloo, a sender that writes a bad header) ------
+
+def _bad_sender(rank, n, fault):
+    """Rank 1 writes a bad header or hello (as another program, or a broken robot, would); rank 0 runs an
+    ordinary optimizer and must name what it received instead of misreading it."""
+    from cocol_dist import network
+    if rank == 1 and fault == "foreign":
+        network.pack_header = lambda *a, **k: torch.full((network.HEADER_BYTES,), 0xAB, dtype=torch.uint8)
+    if rank == 1 and fault == "channel":
+        good = network.pack_header
+        network.pack_header = lambda channel, *a, **k: good(channel + 1, *a, **k)
+    if rank == 1 and fault == "hello":
+        network.HELLO_MAGIC = 0x12345678
+    theta = torch.nn.Parameter(torch.ones(4))
+    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1)
+    for _ in range(2):
+        opt.zero_grad()
+        theta.sum().backward()
+        opt.step()
+    return opt.channel
+
+
+@pytest.mark.parametrize("fault,expected", [
+    ("foreign", r"rank 0, round 0: message from rank 1 is not a cocol_dist message \(magic 0xabababab\)"),
+    ("channel", r"rank 0, round 0: expected a channel-(\d+) message from rank 1, got channel (\d+) from rank 1"),
+    ("hello", r"rank 0, round 0: rank 1 did not send a cocol_dist hello \(protocol \d+, magic 0x12345678\): "
+              r"another program or another cocol_dist version\?"),
+])
+def test_a_foreign_or_wrong_channel_message_is_named_not_misread(fault, expected):
+    errors = run_group(_bad_sender, 2, fault, timeout=60, comm_timeout=5, expect_failure=True)
+    name, msg = errors[0]
+    assert name == "MessageMismatch", (name, msg)
+    found = re.search(expected, msg)
+    assert found, msg
+    if fault == "channel":
+        assert int(found.group(2)) == int(found.group(1)) + 1
+
+
+def _two_optimizers_on_rank_1(rank, n):
+    if rank == 1:  # builds one optimizer more than rank 0 first: its exchanges use the next channel
+        cd.DecentralizedOptimizer([torch.nn.Parameter(torch.ones(2))], algorithm="dsgd",
+                                  topology=cd.topology.ring(n), lr=0.1)
+    _bad_sender(rank, n, None)
+
+
+def test_ranks_on_different_channels_see_a_silent_neighbour():
+    """Channels are part of the gloo tag, so a message on another channel never arrives: a rank that built
+    its optimizers in another order waits, then names the neighbour and the hello it waited for."""
+    t0 = time.monotonic()
+    errors = run_group(_two_optimizers_on_rank_1, 2, timeout=60, comm_timeout=2, expect_failure=True)
+    assert time.monotonic() - t0 < 30
+    name, msg = errors[0]
+    assert name == "NeighborTimeout"
+    assert "rank 0, round 0: waiting for the hello of neighbour rank 1: it did not answer within 2 s" in msg
+
+
+# -- the optimizer and round planner's remaining argument checks ---------------------------------------
+
+def test_local_steps_must_agree_across_param_groups():
+    a, b = torch.nn.Parameter(torch.ones(2, 3)), torch.nn.Parameter(torch.ones(2, 1))
+    with pytest.raises(ValueError, match=r"local_steps must be the same in every param group \(rounds are global\)"):
+        cd.DecentralizedOptimizer([{"params": [a], "local_steps": 2}, {"params": [b], "local_steps": 3}],
+                                  algorithm="cocol", topology=cd.topology.ring(2), network=cd.SimNetwork(2))
+
+
+def test_custom_mixing_weights_of_the_wrong_shape_or_a_bad_row_are_refused():
+    from cocol_dist.rounds import RoundPlanner
+    ring = cd.topology.ring(4)
+    negative = lambda g: np.array([[1.2, -0.1, 0, -0.1], [-0.1, 1.2, -0.1, 0], [0, -0.1, 1.2, -0.1],
+                                   [-0.1, 0, -0.1, 1.2]])
+    with pytest.raises(cd.TopologyError, match=r"round 0: mixing weight row 0 must be non-negative and sum to 1, "
+                                               r"sums to 1"):
+        RoundPlanner(ring, 4, 0, weights=negative).plan(0)
+    halves = lambda g: np.full((4, 4), 0.5) * nx_adjacency_with_self(g)
+    with pytest.raises(cd.TopologyError, match=r"round 0: mixing weight row 2 must be non-negative and sum to 1, "
+                                               r"sums to 1.5"):
+        RoundPlanner(ring, 4, 2, weights=halves).plan(0)
+    with pytest.raises(cd.TopologyError, match=r"round 0: mixing matrix has shape \(3, 3\), expected \(4, 4\)"):
+        RoundPlanner(ring, 4, 0, weights=lambda g: np.eye(3)).plan(0)
+
+
+def nx_adjacency_with_self(graph):
+    import networkx as nx
+    return nx.to_numpy_array(graph, nodelist=range(graph.number_of_nodes())) + np.eye(graph.number_of_nodes())
+
+
+def test_a_checkpoint_without_the_algorithms_state_is_named():
+    theta = torch.nn.Parameter(torch.ones(2, 3))
+    opt = cd.DecentralizedOptimizer([theta], algorithm="cocol", topology=cd.topology.ring(2), lr=0.1,
+                                    network=cd.SimNetwork(2))
+    theta.sum().backward()
+    opt.step()
+    state = opt.state_dict()
+    algorithm_state = state["decentralized"]["algorithm_state"]
+    assert "y" in algorithm_state
+    del algorithm_state["y"]
+    with pytest.raises(KeyError, match=r"cocol: checkpoint lacks algorithm state \['y'\]"):
+        opt.load_state_dict(state)
+
+
+def test_a_non_gloo_process_group_is_refused_naming_its_backend():
+    """A real process group of another backend: torch's own 'fake' backend (this CPU build of torch has
+    no NCCL), in a process of its own, as the group is process-wide."""
+    code = ("import torch, torch.distributed as dist\n"
+            "from torch.testing._internal.distributed.fake_pg import FakeStore\n"
+            "dist.init_process_group('fake', store=FakeStore(), rank=0, world_size=2)\n"
+            "import cocol_dist as cd\n"
+            "try:\n"
+            "    cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(3))], topology=cd.topology.ring(2))\n"
+            "except cd.runtime.RuntimeNotInitialized as exc:\n"
+            "    print('refused:', exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert ("refused: cocol_dist exchanges messages over gloo; the process group uses 'fake': call "
+            "cd.init(backend='gloo')") in out.stdout, out.stdout + out.stderr[-2000:]

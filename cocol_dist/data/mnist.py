@@ -122,12 +122,32 @@ def default_cache_dir() -> Path:
     return Path("~/.cache/cocol_dist/mnist").expanduser()
 
 
-def _fix_hint(path: Path) -> str:
-    return f"re-download with --download or delete the cache dir {path.parent}"
+def _official_name(path: Path) -> Optional[str]:
+    name = path.name if path.name in FILES else path.name + ".gz"
+    return name if name in FILES else None
 
 
-def _corrupt(path: Path, what: str) -> MNISTError:
-    return MNISTError(f"{path}: {what}; {_fix_hint(path)}")
+def _fix_hint(path: Path, cache: bool = False) -> str:
+    """What to do about a bad file. In the download cache (ours) it can go: a run with internet
+    downloads it afresh. In a directory of the user's own (``--data-dir``) nothing is deleted or
+    downloaded for them: they replace the file or point elsewhere."""
+    if cache:
+        return (f"delete {path} and run again online: it is downloaded afresh (checksum verified); offline, "
+                f"pass --data-dir DIR holding intact copies ({OFFLINE_HINT} holds the 10k test set)")
+    name = _official_name(path)
+    source = f" (the official {name}: {MIRRORS[0]}{name})" if name else ""
+    return f"replace it with an intact copy{source}, or pass --data-dir another directory"
+
+
+def _corrupt(path: Path, what: str, cache: bool = False) -> MNISTError:
+    return MNISTError(f"{path}: {what}; {_fix_hint(path, cache)}")
+
+
+def _is_cache(directory: Path) -> bool:
+    try:
+        return directory.expanduser().resolve() == default_cache_dir().resolve()
+    except OSError:
+        return False
 
 
 # ----------------------------------------------------------------------------
@@ -144,46 +164,51 @@ def read_idx(path: PathLike) -> np.ndarray:
     gzip-compressed; other files are decompressed if they start with the gzip
     magic and read raw otherwise. Any problem raises :class:`MNISTError`.
     """
-    path = Path(path)
+    return _read_idx(Path(path), cache=False)
+
+
+def _read_idx(path: Path, cache: bool) -> np.ndarray:
     try:
         data = path.read_bytes()
     except OSError as e:
-        raise MNISTError(f"{path}: cannot read ({e.strerror or e}); {_fix_hint(path)}") from None
+        raise MNISTError(f"{path}: cannot read ({e.strerror or e}); check the file's permissions, "
+                         f"or {_fix_hint(path, cache)}") from None
     is_gzip = data[:2] == b"\x1f\x8b"
     if path.name.endswith(".gz") and not is_gzip:
-        raise _corrupt(path, "not a gzip file (bad gzip magic)")
+        raise _corrupt(path, "not a gzip file (bad gzip magic)", cache)
     if is_gzip:
         try:
             data = gzip.decompress(data)
         except (OSError, EOFError, zlib.error) as e:  # BadGzipFile is an OSError
             msg = str(e) or type(e).__name__
-            raise _corrupt(path, f"corrupt or truncated gzip data ({msg})") from None
-    return _parse_idx(data, path)
+            raise _corrupt(path, f"corrupt or truncated gzip data ({msg}; an interrupted download or copy?)",
+                           cache) from None
+    return _parse_idx(data, path, cache)
 
 
-def _parse_idx(data: bytes, path: Path) -> np.ndarray:
+def _parse_idx(data: bytes, path: Path, cache: bool = False) -> np.ndarray:
     if len(data) < 4:
-        raise _corrupt(path, f"too short for an IDX header ({len(data)} bytes)")
+        raise _corrupt(path, f"too short for an IDX header ({len(data)} bytes)", cache)
     if data[0] != 0 or data[1] != 0:
-        raise _corrupt(path, f"bad IDX magic {data[:4].hex()} (expected 0000<type><ndim>)")
+        raise _corrupt(path, f"bad IDX magic {data[:4].hex()} (expected 0000<type><ndim>): not an IDX file", cache)
     code, ndim = data[2], data[3]
     if code not in _IDX_DTYPES:
-        raise _corrupt(path, f"unknown IDX data type 0x{code:02x}")
+        raise _corrupt(path, f"unknown IDX data type 0x{code:02x}", cache)
     if ndim == 0:
-        raise _corrupt(path, "IDX header declares 0 dimensions")
+        raise _corrupt(path, "IDX header declares 0 dimensions", cache)
     header = 4 + 4 * ndim
     if len(data) < header:
-        raise _corrupt(path, f"truncated IDX header ({len(data)} of {header} bytes)")
+        raise _corrupt(path, f"truncated IDX header ({len(data)} of {header} bytes)", cache)
     dims = tuple(int(d) for d in np.frombuffer(data, dtype=">u4", count=ndim, offset=4))
     dtype = _IDX_DTYPES[code]
     expected = int(np.prod(dims, dtype=np.int64)) * dtype.itemsize
     actual = len(data) - header
     shape = "x".join(map(str, dims))
     if actual < expected:
-        raise _corrupt(path, f"truncated: dims {shape} need {expected} data bytes, file has {actual}")
+        raise _corrupt(path, f"truncated: dims {shape} need {expected} data bytes, file has {actual}", cache)
     if actual > expected:
         raise _corrupt(
-            path, f"wrong dims: header says {shape} ({expected} data bytes) but file has {actual}"
+            path, f"wrong dims: header says {shape} ({expected} data bytes) but file has {actual}", cache
         )
     arr = np.frombuffer(data, dtype=dtype, offset=header).reshape(dims)
     return arr.astype(dtype.newbyteorder("="), copy=True)  # native order, writable
@@ -384,23 +409,26 @@ def _find(data_dir: Path, name: str) -> Optional[Path]:
     return None
 
 
-def _read_pair(img_path: Path, lbl_path: Path, sums: Mapping[str, str]) -> tuple:
+def _read_pair(img_path: Path, lbl_path: Path, sums: Mapping[str, str], cache: bool = False) -> tuple:
+    """Both files read and checked first (a damaged file is named with what is wrong with it), then
+    their MD5s (a readable file that is not the official one is named as such)."""
+    images = _read_idx(img_path, cache)
+    labels = _read_idx(lbl_path, cache)
+    if images.ndim != 3 or images.shape[1:] != IMAGE_SHAPE or images.dtype != np.uint8:
+        raise _corrupt(img_path, f"expected uint8 Nx28x28 images, got {images.dtype} {images.shape}", cache)
+    if labels.ndim != 1 or labels.dtype != np.uint8:
+        raise _corrupt(lbl_path, f"expected uint8 N labels, got {labels.dtype} {labels.shape}", cache)
+    if labels.shape[0] != images.shape[0]:
+        raise _corrupt(
+            lbl_path, f"{labels.shape[0]} labels but {images.shape[0]} images in {img_path.name}", cache
+        )
+    if labels.size and labels.max() >= NUM_CLASSES:
+        raise _corrupt(lbl_path, f"label {int(labels.max())} out of range 0..9", cache)
     for p in (img_path, lbl_path):
         md5 = sums.get(p.name)  # only the published .gz names carry checksums
         if md5 is not None and not verify_md5(p, md5):
-            raise _corrupt(p, f"MD5 mismatch (expected {md5}), the file is corrupt")
-    images = read_idx(img_path)
-    labels = read_idx(lbl_path)
-    if images.ndim != 3 or images.shape[1:] != IMAGE_SHAPE or images.dtype != np.uint8:
-        raise _corrupt(img_path, f"expected uint8 Nx28x28 images, got {images.dtype} {images.shape}")
-    if labels.ndim != 1 or labels.dtype != np.uint8:
-        raise _corrupt(lbl_path, f"expected uint8 N labels, got {labels.dtype} {labels.shape}")
-    if labels.shape[0] != images.shape[0]:
-        raise _corrupt(
-            lbl_path, f"{labels.shape[0]} labels but {images.shape[0]} images in {img_path.name}"
-        )
-    if labels.size and labels.max() >= NUM_CLASSES:
-        raise _corrupt(lbl_path, f"label {int(labels.max())} out of range 0..9")
+            raise _corrupt(p, f"readable, but its MD5 {md5sum(p)} is not the official file's {md5} "
+                              "(another version, or re-compressed?)", cache)
     return images, labels.astype(np.int64)
 
 
@@ -458,17 +486,18 @@ def load(
     if download:
         _download(ddir, mirrors=mirrors, progress=progress, checksums=sums)
     found = {name: _find(ddir, name) for name in FILES}
+    cache = _is_cache(ddir)  # a bad file in the download cache may be deleted; in the user's own folder, not
 
     if all(found.values()):
-        tr_x, tr_y = _read_pair(found[TRAIN_IMAGES], found[TRAIN_LABELS], sums)
-        va_x, va_y = _read_pair(found[TEST_IMAGES], found[TEST_LABELS], sums)
+        tr_x, tr_y = _read_pair(found[TRAIN_IMAGES], found[TRAIN_LABELS], sums, cache)
+        va_x, va_y = _read_pair(found[TEST_IMAGES], found[TEST_LABELS], sums, cache)
         source = (
             f"full MNIST: {len(tr_y)} train / {len(va_y)} test "
             "(validation = official test set)"
         )
         full = True
     elif found[TEST_IMAGES] and found[TEST_LABELS]:
-        x, y = _read_pair(found[TEST_IMAGES], found[TEST_LABELS], sums)
+        x, y = _read_pair(found[TEST_IMAGES], found[TEST_LABELS], sums, cache)
         tr_idx, va_idx = stratified_split(y, val_fraction, seed)
         tr_x, tr_y, va_x, va_y = x[tr_idx], y[tr_idx], x[va_idx], y[va_idx]
         source = (
@@ -478,11 +507,14 @@ def load(
         full = False
     else:
         present = [n for n, p in found.items() if p]
-        extra = f" (found only {', '.join(present)})" if present else ""
+        extra = (f" (found only {', '.join(present)})" if present
+                 else "" if ddir.is_dir() else " (no such directory)")
+        todo = ("pass --download (needs internet) or --data-dir pointing to them" if cache else
+                "point --data-dir at the directory that holds them, or leave --data-dir out to use the "
+                "download cache")
         raise MNISTError(
-            f"no MNIST files in {ddir}{extra}: expected train-*/t10k-* IDX files; pass --download "
-            f"(needs internet) or --data-dir pointing to them (offline here: {OFFLINE_HINT} "
-            "holds the 10k test set)"
+            f"no MNIST files in {ddir}{extra}: expected train-*/t10k-* IDX files; {todo} (offline here: "
+            f"{OFFLINE_HINT} holds the 10k test set)"
         )
     return MNISTData(
         train_images=torch.from_numpy(np.ascontiguousarray(tr_x)),

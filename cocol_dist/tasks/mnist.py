@@ -29,14 +29,17 @@ def resolve_dataset(cfg, rank):
             return data.load(cfg["data_dir"], seed=seed), None
         cache, note = data.default_cache_dir(), None
         if not cfg["no_download"]:
+            failed = None
             if rank == 0:
                 try:
                     data.download(cache)
                 except data.MNISTError as exc:
                     if cfg["download"]:
-                        raise
+                        failed = exc
                     note = f"download failed: {str(exc).split(': http')[0]}"
-            runtime.barrier()
+            runtime.barrier()  # reached by rank 0 also when its download failed: nobody waits for it in vain
+            if failed is not None:
+                raise failed
         try:
             return data.load(cache, seed=seed), note
         except data.MNISTError:
@@ -119,6 +122,25 @@ class MNISTTask(Task):
         g.add_argument("--train-subset", type=int, default=None,
                        help="use only this many training images per robot (quick tests)")
         g.add_argument("--val-subset", type=int, default=None, help="use only this many validation images")
+
+    def check(self, args, n):
+        if min(args.batch_size, args.centralized_batch) < 1 or any(
+                v is not None and v < 1 for v in (args.train_subset, args.val_subset)):
+            raise SystemExit("error: --batch-size, --centralized-batch, --train-subset and --val-subset must be >= 1")
+        if args.download and args.no_download:
+            raise SystemExit("error: --download (require the full MNIST) and --no-download contradict each other; "
+                             "pass one of them")
+        if args.algorithm == CENTRALIZED:
+            return []
+        if args.split == "one-class":
+            try:  # needs only N, not the data: refused before any robot loads anything
+                data.split_one_class(np.arange(data.NUM_CLASSES), n)
+            except ValueError as exc:
+                raise SystemExit(f"error: {exc}") from None
+        if n == 1:
+            return [f"warning: with --split {args.split} this one robot holds every training image, all ten "
+                    "digits" + (" (not one digit class)" if args.split == "one-class" else "")]
+        return []
 
     def algorithm_defaults(self, algorithm):
         # experiment-spec §3.4: batch 64, 2000 rounds, Adam with log decay 5e-3 → 5e-4 for CoCoL/DiNNO.

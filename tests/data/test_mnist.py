@@ -108,7 +108,8 @@ def test_idx_corrupt(tmp_path, content, name, needle):
         read_idx(p)
     msg = str(ei.value)
     assert str(p) in msg and needle in msg
-    assert "--download" in msg and str(tmp_path) in msg
+    # a file of the user's own: replace it; nothing to delete, and --download would not help
+    assert "replace it with an intact copy" in msg and "delete" not in msg and "--download" not in msg
     assert "\n" not in msg
 
 
@@ -175,9 +176,12 @@ def test_load_full(tmp_path):
 
 def test_load_md5_mismatch_and_skip(tmp_path):
     write_set(tmp_path, "t10k", 50, 7)
-    with pytest.raises(MNISTError) as ei:  # default table: synthetic files are "corrupt"
+    with pytest.raises(MNISTError) as ei:  # default table: synthetic files are readable, but not the official ones
         mnist.load(tmp_path)
-    assert TEST_IMAGES in str(ei.value) and "corrupt" in str(ei.value)
+    msg = str(ei.value)
+    assert f"{tmp_path / TEST_IMAGES}: readable, but its MD5 {md5_of(tmp_path / TEST_IMAGES)} is not the official " \
+           f"file's {MD5S[TEST_IMAGES]}" in msg
+    assert f"replace it with an intact copy (the official {TEST_IMAGES}: {mnist.MIRRORS[0]}{TEST_IMAGES})" in msg
     assert mnist.load(tmp_path, checksums={}).n_train + 0 > 0  # {} skips the checks
 
 
@@ -201,8 +205,9 @@ def test_load_missing(tmp_path, monkeypatch):
     with pytest.raises(MNISTError) as ei:
         mnist.load(tmp_path / "empty")
     msg = str(ei.value)
-    assert "no MNIST files" in msg and "--download" in msg and "--data-dir" in msg
-    assert "shared/data/mnist" in msg
+    # a folder of the user's: --download would fill the cache, not this folder
+    assert f"no MNIST files in {tmp_path / 'empty'} (no such directory)" in msg and "--download" not in msg
+    assert "point --data-dir at the directory that holds them" in msg and "shared/data/mnist" in msg
     # train files alone are not enough either
     write_set(tmp_path, "train", 20, 1)
     with pytest.raises(MNISTError, match="found only"):
@@ -210,8 +215,8 @@ def test_load_missing(tmp_path, monkeypatch):
     # default dir comes from $COCOL_DIST_DATA
     monkeypatch.setenv("COCOL_DIST_DATA", str(tmp_path / "env"))
     assert mnist.default_cache_dir() == tmp_path / "env"
-    with pytest.raises(MNISTError, match="env"):
-        mnist.load()
+    with pytest.raises(MNISTError, match=r"env.*pass --download \(needs internet\) or --data-dir"):
+        mnist.load()  # the download cache: there, --download is what fills it
     monkeypatch.delenv("COCOL_DIST_DATA")
     assert mnist.default_cache_dir() == Path.home() / ".cache" / "cocol_dist" / "mnist"
 
@@ -392,4 +397,51 @@ def test_mnist_labels_out_of_range_are_reported_with_the_file(tmp_path):
     mnist.write_idx(tmp_path / "t10k-images-idx3-ubyte", np.zeros((3, 28, 28), np.uint8), compress=False)
     mnist.write_idx(tmp_path / "t10k-labels-idx1-ubyte", np.array([1, 12, 3], np.uint8), compress=False)
     with pytest.raises(mnist.MNISTError, match=r"t10k-labels-idx1-ubyte.*label 12 out of range 0\.\.9"):
+        mnist.load(tmp_path)
+
+
+# ------------------------------------------------ what a bad file's message tells the user to do
+
+
+def _truncated_test_set(d):
+    images, labels = synthetic(40, 11)
+    write_idx(Path(d) / TEST_IMAGES, images)
+    write_idx(Path(d) / TEST_LABELS, labels)
+    whole = (Path(d) / TEST_IMAGES).read_bytes()
+    (Path(d) / TEST_IMAGES).write_bytes(whole[: len(whole) // 2])  # an interrupted copy
+    return Path(d) / TEST_IMAGES
+
+
+def test_a_damaged_file_in_the_users_folder_is_named_with_what_to_do(tmp_path):
+    bad = _truncated_test_set(tmp_path)
+    with pytest.raises(MNISTError) as ei:
+        mnist.load(tmp_path)
+    msg = str(ei.value)
+    assert msg.startswith(f"{bad}: corrupt or truncated gzip data (")
+    assert "an interrupted download or copy?" in msg  # what is wrong, not just a checksum
+    assert f"replace it with an intact copy (the official {TEST_IMAGES}: {mnist.MIRRORS[0]}{TEST_IMAGES})" in msg
+    assert "delete" not in msg and "--download" not in msg and "\n" not in msg
+
+
+def test_a_damaged_file_in_the_download_cache_may_be_deleted_and_fetched_again(tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    monkeypatch.setenv("COCOL_DIST_DATA", str(cache))
+    bad = _truncated_test_set(cache)
+    with pytest.raises(MNISTError) as ei:
+        mnist.load()
+    msg = str(ei.value)
+    assert f"delete {bad} and run again online: it is downloaded afresh (checksum verified)" in msg
+    assert "offline, pass --data-dir DIR holding intact copies" in msg
+    assert f"delete the cache dir" not in msg and f"delete {cache};" not in msg  # the file, not the folder
+
+
+def test_mnist_images_of_the_wrong_shape_are_named_with_the_file(tmp_path):
+    mnist.write_idx(tmp_path / "t10k-images-idx3-ubyte", np.zeros((3, 28, 27), np.uint8), compress=False)
+    mnist.write_idx(tmp_path / "t10k-labels-idx1-ubyte", np.array([1, 2, 3], np.uint8), compress=False)
+    with pytest.raises(MNISTError, match=r"t10k-images-idx3-ubyte: expected uint8 Nx28x28 images, got uint8 "
+                                         r"\(3, 28, 27\); replace it with an intact copy"):
+        mnist.load(tmp_path)
+    mnist.write_idx(tmp_path / "t10k-images-idx3-ubyte", np.zeros((3, 28, 28), np.float32), compress=False)
+    with pytest.raises(MNISTError, match=r"expected uint8 Nx28x28 images, got float32 \(3, 28, 28\)"):
         mnist.load(tmp_path)
