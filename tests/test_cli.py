@@ -1,10 +1,13 @@
 """`cocol-dist` command line: algorithms, topology, info, run (dry run and errors)."""
+import json
 import math
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from click.testing import CliRunner
 
@@ -195,3 +198,98 @@ def test_floorplan_and_maps_name_a_missing_file(tmp_path):
     assert result.exit_code != 0 and "no.png" in result.output
     result = CliRunner().invoke(main, ["maps", str(tmp_path / "norun"), "--out", str(tmp_path / "m.png")])
     assert result.exit_code != 0 and "norun" in result.output
+
+
+# -- the report's and the launcher's remaining bad input ---------------------------------------------------
+
+def _run_dir(path, rows, config=None):
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps({"algorithm": "cocol"} if config is None else config))
+    (path / "log.jsonl").write_text("".join(r if isinstance(r, str) else json.dumps(r) + "\n" for r in rows))
+    return str(path)
+
+
+def test_report_names_what_is_wrong_with_a_run_directory(tmp_path):
+    good = {"round": 0, "bytes": 0, "loss_mean": 1.0, "loss_min": 1.0, "loss_max": 1.0}
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("x")
+    cases = [
+        ([str(a_file)], f"Error: {a_file} is not a run directory"),
+        ([_run_dir(tmp_path / "list", [good], config=[1, 2])],
+         f"Error: {tmp_path / 'list' / 'config.json'}: expected a JSON object, got list"),
+        ([_run_dir(tmp_path / "cut", ['{"round": 0, "loss_me'])],
+         f"Error: {tmp_path / 'cut' / 'log.jsonl'} has no complete evaluations"),
+        ([_run_dir(tmp_path / "nan", [dict(good, loss_mean=float("nan"))])], "Error: metric 'loss' has no finite values"),
+        ([_run_dir(tmp_path / "bare", [{"round": 0, "bytes": 0}])],
+         f"Error: {tmp_path / 'bare' / 'log.jsonl'} logs no metrics (no keys ending in _mean)"),
+    ]
+    for run_dirs, expected in cases:
+        result = invoke("report", *run_dirs, "--out", str(tmp_path / "out"))
+        assert result.exit_code == 1, result.output
+        lines = [l for l in result.output.splitlines() if not l.startswith("Warning: ")]
+        assert lines == [expected], result.output
+
+
+def test_report_without_runs_or_matplotlib_says_so(tmp_path, monkeypatch):
+    from cocol_dist import report as rep
+    with pytest.raises(rep.ReportError, match="^no runs given$"):
+        rep.report([], tmp_path / "out")
+    run = _run_dir(tmp_path / "r", [{"round": 0, "bytes": 0, "accuracy_mean": 0.5, "accuracy_min": 0.5,
+                                     "accuracy_max": 0.5}])
+    monkeypatch.setitem(sys.modules, "matplotlib.backends.backend_agg", None)  # as if matplotlib were missing
+    result = invoke("report", run, "--out", str(tmp_path / "out"))
+    assert result.exit_code == 1 and result.output.strip() == "Error: plots need matplotlib: pip install matplotlib"
+
+
+def test_run_with_an_empty_master_addr_is_a_usage_error():
+    with pytest.raises(ValueError, match="^master_addr must be a host name or address, got ''$"):
+        launcher.torchrun_command(DEMO, [], robots=2, nnodes=2, master_addr="")
+    result = invoke("run", "--robots", "2", "--nnodes", "2", "--master-addr", "", "--dry-run", DEMO)
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    assert "Error: master_addr must be a host name or address, got ''" in result.output
+
+
+def test_floorplan_of_an_unsupported_mode_or_too_small_is_named(tmp_path):
+    from PIL import Image
+    Image.fromarray(np.zeros((20, 20), np.uint16)).save(tmp_path / "deep.png")  # a 16-bit grayscale PNG
+    Image.fromarray(np.zeros((2, 2), np.uint8)).save(tmp_path / "tiny.png")
+    for name, expected in (("deep.png", "image mode 'I;16' is not supported; save it as an 8-bit grayscale PNG "
+                                        "(0 = free, 255 = wall)"),
+                           ("tiny.png", "image of shape (2, 2) is too small")):
+        result = invoke("floorplan", "--out", str(tmp_path / "o"), "--floorplan", str(tmp_path / name))
+        assert result.exit_code == 1 and result.output.strip() == f"Error: floor plan {tmp_path / name}: {expected}"
+
+
+# -- an example under torchrun: bad input is one line from rank 0, not one traceback per robot -------------
+
+def _torchrun_mnist(tmp_path, n, flags):
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n), "--tee", "3",
+           str(ROOT / "examples" / "mnist.py"), "--no-progress", "--out", str(tmp_path / "run"), *flags]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=ROOT,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+
+def _worker_lines(output):
+    """Lines the robots printed (torchrun --tee prefixes them with [default<rank>]:)."""
+    return [l for l in output.splitlines() if re.match(r"\[default\d+\]:", l)]
+
+
+@pytest.mark.parametrize("case", ["flag", "data"])
+def test_bad_input_under_torchrun_is_one_line_from_rank_0_and_exit_code_2(tmp_path, case):
+    if case == "flag":  # a ValueError of the Python API, found before any process group starts
+        flags, text = ["--lr", "-0.005"], "error: lr must be a positive number, got -0.005 (param group 0)"
+    else:  # found by every robot after the group started: a damaged file in the user's own --data-dir
+        from cocol_dist.data import mnist as data
+        data.write_idx(tmp_path / data.TEST_IMAGES, np.zeros((20, 28, 28), np.uint8))
+        data.write_idx(tmp_path / data.TEST_LABELS, np.arange(20, dtype=np.uint8) % 10)
+        whole = (tmp_path / data.TEST_IMAGES).read_bytes()
+        (tmp_path / data.TEST_IMAGES).write_bytes(whole[:len(whole) // 2])
+        flags, text = ["--data-dir", str(tmp_path), "--split", "iid"], f"{tmp_path / data.TEST_IMAGES}: corrupt or " \
+                                                                       "truncated gzip data"
+    proc = _torchrun_mnist(tmp_path, 2, flags)
+    lines = _worker_lines(proc.stdout + proc.stderr)
+    assert [l.split(":", 1)[0] for l in lines] == ["[default0]"], lines  # one line, from rank 0 only
+    assert lines[0].startswith("[default0]:error: ") and text in lines[0], lines
+    assert "Traceback" not in "".join(lines)
+    exit_codes = re.findall(r"exitcode\s*:\s*(-?\d+)", proc.stderr)  # torchrun's summary of its workers
+    assert exit_codes and "2" in exit_codes and set(exit_codes) <= {"2", "-15"}, proc.stderr[-3000:]

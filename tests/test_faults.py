@@ -346,3 +346,22 @@ def test_a_non_gloo_process_group_is_refused_naming_its_backend():
     assert out.returncode == 0, out.stderr[-2000:]
     assert ("refused: cocol_dist exchanges messages over gloo; the process group uses 'fake': call "
             "cd.init(backend='gloo')") in out.stdout, out.stdout + out.stderr[-2000:]
+
+
+def test_bad_waypoint_files_are_named(tmp_path):
+    from cocol_dist.data import trajectories as tr
+    square = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"waypoint directory .*empty: no 1\.npy, 2\.npy, \.\.\. files"):
+        tr.load_waypoints(tmp_path / "empty")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    np.save(bad / "1.npy", np.where(np.eye(4, 2) > 0, np.nan, square))
+    with pytest.raises(ValueError, match=r"waypoint file .*1\.npy: waypoints contain NaN or infinity"):
+        tr.load_waypoints(bad)
+    np.save(bad / "1.npy", np.array([["a", "b"]] * 4))
+    with pytest.raises(ValueError, match=r"waypoint file .*1\.npy: waypoints must be numeric, got dtype <U1"):
+        tr.load_waypoints(bad)
+    np.save(bad / "1.npy", np.array([{"x": 1}] * 4, dtype=object))  # needs pickle: not a plain array
+    with pytest.raises(ValueError, match=r"waypoint file .*1\.npy: not a numeric \.npy array \("):
+        tr.load_waypoints(bad)
