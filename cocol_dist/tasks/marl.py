@@ -17,6 +17,16 @@ evaluates all three policies with per-robot noise generators seeded alike everyw
 Each message carries a checksum of the sender's world state, so a copy that drifts (another seed,
 another library version) stops the run with an error naming the robot.
 
+Batched worlds (--envs N). Instead of one mpe2 world, every process steps N worlds of
+`cocol_dist.envs.batched_predator_prey` (a tensor port of the same mpe2 dynamics, tested against it)
+and runs each rollout's episodes N at a time; world w of a batch is the episode mpe2 would have spawned
+at that index. Both world-sync modes and the checksum work as for one world (the actions message holds
+N actions per robot); --watch --envs N renders world 0 of N batched worlds.
+
+Simulated backend (--backend sim): the three predators in one process, one shared world and no world
+exchange, the same algorithms and byte accounting through the simulated network; robot j acts with its
+own actor and noise generator j as on gloo, so a sim run repeats the three-process run.
+
 Iterations and rounds. One iteration = one rollout (14 episodes of 50 env cycles) followed by the
 PPO epochs on it. How the epochs map onto rounds depends on the algorithm:
 - cocol, dinno, kgt, dsgd: the epochs are the algorithm's T local steps, one communication round per
