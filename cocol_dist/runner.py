@@ -133,7 +133,12 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
 class ArgumentParser(argparse.ArgumentParser):
     """A parser for robot processes: a bad flag raises SystemExit("error: …") (one line, which `main`
-    prints on rank 0 only), and --help is printed by rank 0 only, not once per robot."""
+    prints on rank 0 only), --help is printed by rank 0 only, not once per robot, and every float flag
+    (of any group, added by anyone) must be finite."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.register("type", float, finite_float)  # argparse looks type=float up in this registry
 
     def error(self, message):
         raise SystemExit(f"error: {message} (see {self.prog} --help)")
@@ -208,9 +213,6 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     h.add_argument("--tracking-gradient", choices=["reuse", "fresh"],
                    help="CoCoL: reuse the first local gradient as ∇L(θᵏ⁺¹) (T grads/round) or draw a fresh one (T+1)")
     task.add_arguments(p.add_argument_group(f"{task.name}"))
-    for action in p._actions:  # every float flag, the task's and any added later, must be finite
-        if action.type is float:
-            action.type = finite_float
     return p
 
 
