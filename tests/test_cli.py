@@ -293,3 +293,59 @@ def test_bad_input_under_torchrun_is_one_line_from_rank_0_and_exit_code_2(tmp_pa
     assert "Traceback" not in "".join(lines)
     exit_codes = re.findall(r"exitcode\s*:\s*(-?\d+)", proc.stderr)  # torchrun's summary of its workers
     assert exit_codes and "2" in exit_codes and set(exit_codes) <= {"2", "-15"}, proc.stderr[-3000:]
+
+
+# -- the quadratic demo shows what the README says, with its defaults --------------------------------------
+
+def _demo_module():
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("_quadratic_demo", DEMO)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_quadratic_demos_defaults_reach_machine_precision_and_show_dsgds_bias():
+    """The demo's own defaults (5 robots on a ring), each algorithm on the simulated network (the same
+    updates as the gloo robots, in one process): the tracking methods and allreduce end within 1e-13 of θ*,
+    DSGD stays ≥ 0.1 away."""
+    import torch
+    from cocol_dist.quadratic import LeastSquares
+    args = _demo_module().build_parser().parse_args([])
+    assert (args.topology, args.rounds) == ("ring", 300)
+    n = 5
+    final = {}
+    for algorithm in sorted(cd.ALGORITHMS):
+        problem = LeastSquares.random(n, dim=args.dim, seed=args.seed)
+        theta = torch.nn.Parameter(torch.zeros(n, args.dim, dtype=torch.float64))
+        extra = {"inner": "sgd"} if algorithm in ("cocol", "dinno", "allreduce") else {}
+        opt = cd.DecentralizedOptimizer([theta], algorithm=algorithm, topology=cd.topology.ring(n), lr=args.lr,
+                                        network=cd.SimNetwork(n), **extra)
+        while opt.round < args.rounds:
+            opt.zero_grad()
+            sum(problem.loss(i, theta[i]) for i in range(n)).backward()
+            opt.step()
+        final[algorithm] = float((theta.detach() - problem.optimum()).norm(dim=1).max())
+    assert final.pop("dsgd") > 0.1, final
+    assert max(final.values()) < 1e-13, final
+
+
+def test_the_quadratic_demo_under_torchrun_prints_its_distances_and_its_timings():
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "5", DEMO]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=ROOT,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = re.findall(r"round\s+(\d+)\s+max ‖θᵢ − θ\*‖ = (\S+)\s+bytes sent by rank 0 = ([\d,]+)", proc.stdout)
+    assert [int(r[0]) for r in rows] == list(range(25, 301, 25)), proc.stdout
+    assert float(rows[-1][1]) < 1e-13, proc.stdout
+    timing = re.search(r"start-up (\d+\.\d) s \(of which .*\); 300 rounds in (\d+\.\d) s", proc.stdout)
+    assert timing, proc.stdout
+    print(f"quadratic demo, 5 robots: start-up {timing.group(1)} s, rounds {timing.group(2)} s")
+
+
+def test_the_quadratic_demos_bad_flags_are_one_line(capsys):
+    demo = _demo_module()
+    with pytest.raises(SystemExit, match=r"argument --lr: expected a finite number, got 'nan'"):
+        demo.build_parser().parse_args(["--lr", "nan"])
+    with pytest.raises(SystemExit, match="--rounds, --dim and --print-every must be >= 1"):
+        demo.check(demo.build_parser().parse_args(["--rounds", "0"]))

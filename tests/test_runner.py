@@ -64,7 +64,7 @@ def test_help_states_each_default_once_and_never_none():
 
 def test_every_float_flag_refuses_nan_and_inf_by_name():
     parser = runner.build_parser(MNISTTask())
-    floats = [a for a in parser._actions if a.type is runner.finite_float]
+    floats = [a for a in parser._actions if a.type is float]
     assert {"--lr", "--mu", "--timeout", "--link-failure"} <= {a.option_strings[0] for a in floats}
     for action in floats:  # every float flag, including ones added after this test was written
         for bad in ("nan", "inf"):
