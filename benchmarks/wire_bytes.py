@@ -36,8 +36,10 @@ from typing import List, Optional, Sequence
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SUBNET = "10.231.7"           # private /24 used only on our own veth pair
-HEADER_BYTES = 64             # cocol_dist.network.HEADER_BYTES (kept literal: no torch import needed here)
-GLOO_PREAMBLES_PER_MESSAGE = 6  # 2 gloo sends (header, payload) x 3 ops (send-ready, recv-ready, data)
+HEADER_BYTES = 48             # cocol_dist.network.HEADER_BYTES (kept literal: no torch import needed here)
+HELLO_BYTES = 256             # cocol_dist.network.HELLO_BYTES: once per directed edge and channel
+GLOO_PREAMBLES_PER_MESSAGE = 3  # 1 gloo send per message x 3 ops (send-ready, recv-ready, data)
+FRAMING_BEFORE = 778          # bytes of framing per message with two sends per message (protocol 1, 2026-12-13)
 
 
 class NetnsUnavailable(RuntimeError):
@@ -183,13 +185,14 @@ def _measure(a: Host, b: Host, script: str, args: Sequence[str], port: int, time
 def quadratic_counted(rounds: int, dim: int) -> dict:
     """What the ByteCounters say crossed the link (both directions) for cocol on ring(4), ranks 0,1 | 2,3.
 
-    Per round every rank sends one message (2 float64 vectors of `dim` + 64-byte header) to each of its two
-    neighbours; the directed edges 1->2, 0->3, 2->1, 3->0 cross. With --print-every = rounds there is one
-    monitoring gather at the end: ranks 2 and 3 each send one float64 (+ header) to rank 0."""
-    message = 2 * dim * 8 + HEADER_BYTES
-    algo = rounds * 4 * message
+    Per round every rank sends one message (2 float64 vectors of `dim`, each padded to 8 bytes, + header)
+    to each of its two neighbours; the directed edges 1->2, 0->3, 2->1, 3->0 cross, and each carries one
+    hello first. With --print-every = rounds there is one monitoring gather at the end: ranks 2 and 3 each
+    send one float64 (+ header) to rank 0."""
+    message = 2 * ((dim * 8 + 7) // 8 * 8) + HEADER_BYTES
+    algo = rounds * 4 * message + (4 * HELLO_BYTES if rounds else 0)
     monitor = 2 * (8 + HEADER_BYTES) if rounds > 0 else 0
-    return {"algo": algo, "monitor": monitor, "messages": rounds * 4 + (2 if rounds else 0),
+    return {"algo": algo, "monitor": monitor, "messages": rounds * 4 + (2 + 4 if rounds else 0),
             "rank0": rounds * 2 * message}
 
 
@@ -207,9 +210,11 @@ def _mnist_counted(out_dir: str) -> dict:
     rows = [json.loads(l) for l in open(os.path.join(out_dir, "log.jsonl"), encoding="utf-8") if l.strip()]
     last = rows[-1]
     per_eval_per_sender = rows[1]["monitor_bytes"] / 3
-    return {"algo": last["bytes"] // 2, "monitor": int(round(len(rows) * 2 * per_eval_per_sender)),
+    return {"algo": last["bytes"] // 2 + 4 * HELLO_BYTES,  # + one hello per crossing directed edge
+            "monitor": int(round(len(rows) * 2 * per_eval_per_sender)),
             "rounds": last["round"], "evals": len(rows), "algo_total": last["bytes"],
-            "messages": 4 * last["round"] + 2 * 2 * len(rows),  # crossing: 4 per round, 2 gathers x 2 senders
+            "uncompressed": last.get("uncompressed_bytes", last["bytes"]) // 2,
+            "messages": 4 * last["round"] + 2 * 2 * len(rows) + 4,  # 4 per round, 2 gathers x 2, hellos
             "accuracy": last.get("accuracy_mean")}
 
 
@@ -219,6 +224,8 @@ def main(argv=None):
     ap.add_argument("--dim", type=int, default=10)
     ap.add_argument("--mnist", action="store_true", help="also a 20-round 2+2-robot MNIST run")
     ap.add_argument("--mnist-rounds", type=int, default=20)
+    ap.add_argument("--mnist-compression", nargs="+", default=["none", "qsgd:8", "topk:0.01"],
+                    help="one MNIST run per --compression spec")
     ap.add_argument("--timeout", type=float, default=300.0, help="per run, seconds")
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results", "wire_bytes.md"))
     args = ap.parse_args(argv)
@@ -244,16 +251,16 @@ def main(argv=None):
                              monitor=c["monitor"], messages=c["messages"]))
             print(f"quadratic rounds={rounds}: wire {m['wire']:,} B in {m['packets']:,} packets, counted "
                   f"{c['algo']:,} + monitor {c['monitor']:,}, {m['wall']:.1f} s", flush=True)
-        if args.mnist:
+        for spec in args.mnist_compression if args.mnist else []:
             port += 1
             with tempfile.TemporaryDirectory() as tmp:
                 out_dir = os.path.join(tmp, "mnist")
                 margs = ["--algorithm", "cocol", "--split", "two-classes", "--rounds", str(args.mnist_rounds),
-                         "--eval-every", "10", "--no-progress", "--out", out_dir]
+                         "--eval-every", "10", "--no-progress", "--out", out_dir, "--compression", spec]
                 m = _measure(a, b, "examples/mnist.py", margs, port, args.timeout)
                 c = _mnist_counted(out_dir)
-            rows.append(dict(run="mnist two-classes", rounds=c["rounds"], **m, counted=c["algo"],
-                             monitor=c["monitor"], messages=c["messages"]))
+            rows.append(dict(run=f"mnist two-classes, {spec}", rounds=c["rounds"], **m, counted=c["algo"],
+                             monitor=c["monitor"], messages=c["messages"], uncompressed=c["uncompressed"]))
             print(f"mnist rounds={c['rounds']}: wire {m['wire']:,} B, counted {c['algo']:,} + monitor "
                   f"{c['monitor']:,}, {m['wall']:.1f} s", flush=True)
     finally:
@@ -283,8 +290,9 @@ def _report(rows: List[dict], args, argv) -> str:
         "* **fixed** = the zero-round run (rendezvous, TCPStore, gloo full-mesh connect, shutdown, "
         f"TCP handshakes, ARP): {base['wire']:,} bytes in {base['packets']:,} packets. It is "
         "subtracted from every other run.",
-        "* **counted** = what the ByteCounters say crossed (both directions): algorithm bytes (payload + 64-byte "
-        "header per message) of the crossing edges; **monitor** = the crossing monitoring gathers (ranks 2, 3 "
+        "* **counted** = what the ByteCounters say crossed (both directions): algorithm bytes (payload + 48-byte "
+        "header per message, and the one 256-byte hello per crossing directed edge) of the crossing edges, "
+        "compressed where the run says so; **monitor** = the crossing monitoring gathers (ranks 2, 3 "
         "→ rank 0), kept out of the algorithm figures by cocol_dist.",
         "* **ratio** = (wire − fixed) / (counted + monitor). **wall s** includes both torchruns' start-up "
         "(not a speed measurement; byte counts do not depend on load).", "",
@@ -310,13 +318,15 @@ def _report(rows: List[dict], args, argv) -> str:
                   f"no fixed cost at all): {wire_pr:,.0f} wire bytes in {pk_pr:.1f} packets for "
                   f"{cnt_pr:,.0f} counted bytes (4 crossing messages of {cnt_pr / 4:,.0f} B): ratio "
                   f"{wire_pr / cnt_pr:.2f}, i.e. {(wire_pr - cnt_pr) / 4:,.0f} bytes of framing per message "
-                  f"({pk_pr / 4:.1f} packets per message). Of those, {GLOO_PREAMBLES_PER_MESSAGE * 48} bytes "
+                  f"({pk_pr / 4:.1f} packets per message; {FRAMING_BEFORE} bytes with the two sends per message "
+                  f"of protocol 1: {((wire_pr - cnt_pr) / 4) / FRAMING_BEFORE:.2f}×). Of those, {GLOO_PREAMBLES_PER_MESSAGE * 48} bytes "
                   f"are gloo preambles ({GLOO_PREAMBLES_PER_MESSAGE} × 48 B, see below) and the remaining "
                   f"{(wire_pr - cnt_pr) / 4 - GLOO_PREAMBLES_PER_MESSAGE * 48:,.0f} bytes are "
                   f"{((wire_pr - cnt_pr) / 4 - GLOO_PREAMBLES_PER_MESSAGE * 48) / (pk_pr / 4):.1f} bytes per "
                   f"frame of Ethernet + IPv4 + TCP headers (14 + 20 + 32 = 66 expected)."]
-    lines += ["", "Where the extra bytes come from: each cocol_dist message is two gloo sends (the 64-byte "
-              "header tensor, then the payload), and each gloo TCP unbound-buffer send is a small rendezvous: "
+    lines += ["", "Where the extra bytes come from: each cocol_dist message is one gloo send (the 48-byte "
+              "header and the payload in one buffer; protocol 1 sent the header and the payload apart, "
+              "twice the framing), and each gloo TCP unbound-buffer send is a small rendezvous: "
               "NOTIFY_SEND_READY from the sender, NOTIFY_RECV_READY from the receiver, then SEND_UNBOUND_BUFFER "
               "with the data, each preceded by gloo's 48-byte preamble (six size_t: nbytes, opcode, slot, "
               "offset, length, roffset; gloo/transport/tcp/pair.h). Each piece is usually its own TCP segment "

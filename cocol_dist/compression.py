@@ -409,6 +409,21 @@ def paper_compressor(algorithm: str, stream: str) -> Compressor:
     return QSGD(PAPER_BITS, granularity, levels=PAPER_LEVELS, name=f"paper:{granularity}")
 
 
+def check_spec(text: str, flag: str = "--compression") -> str:
+    """Validate a spec's form without knowing the algorithm (a command line's type check)."""
+    if "=" not in text:
+        if text.strip().lower() != "paper":
+            parse_one(text, flag)
+        return text
+    for part in text.split(","):
+        key, sep, value = part.partition("=")
+        if not sep or not key.strip():
+            raise _bad(text, f"{part!r} is not STREAM=SPEC", flag)
+        if value.strip().lower() != "paper":
+            parse_one(value, flag)
+    return text
+
+
 CompressionSpec = Union[None, str, Compressor, Mapping[str, Union[str, Compressor]]]
 
 
@@ -450,4 +465,4 @@ def resolve(spec: CompressionSpec, algorithm: str, streams: Sequence[str],
 
 
 __all__ = ["Compressor", "CompressionError", "Identity", "Cast", "QSGD", "TopK", "RandK", "Sign", "parse_one",
-           "resolve", "pack_bits", "unpack_bits", "SPEC_FORMS"]
+           "resolve", "check_spec", "pack_bits", "unpack_bits", "SPEC_FORMS"]

@@ -342,10 +342,10 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
 
     def local_traffic(self):
         """Per local robot (one for gloo, N for a simulated team): algorithm bytes sent (headers
-        included), payload bytes sent, monitoring bytes sent."""
+        included), payload bytes sent, monitoring bytes sent, and the algorithm bytes uncompressed."""
         counters = self.counter.robots if self.stacked else [self.counter]
         return [(c.summary(ALGORITHM)["bytes_sent"], c.summary(ALGORITHM)["payload_bytes_sent"],
-                 c.summary(MONITOR)["bytes_sent"]) for c in counters]
+                 c.summary(MONITOR)["bytes_sent"], c.summary(ALGORITHM)["uncompressed_bytes_sent"]) for c in counters]
 
     def gather(self, vector: torch.Tensor, dst: int = 0):
         """Collect `vector` from every rank on `dst` (a list in rank order there, None elsewhere),
