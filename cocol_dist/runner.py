@@ -33,6 +33,7 @@ import torch
 from . import runtime, topology as topo
 from .algorithms import ALGORITHMS
 from .optimizer import DecentralizedOptimizer
+from .compression import CompressionError, check_spec
 from .simnet import SimNetwork
 
 CENTRALIZED = "centralized"
@@ -148,6 +149,14 @@ class ArgumentParser(argparse.ArgumentParser):
             super()._print_message(message, file)
 
 
+def compression_spec(text: str) -> str:
+    """argparse type of --compression: a valid spec form (the algorithm's streams are checked later)."""
+    try:
+        return check_spec(text)
+    except CompressionError as exc:
+        raise argparse.ArgumentTypeError(str(exc).replace("--compression ", "")) from None
+
+
 def finite_float(text: str) -> float:
     """argparse type of every float flag: a finite number (nan and inf are refused by name)."""
     try:
@@ -212,13 +221,25 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     h.add_argument("--inner", choices=["adam", "adamw", "sgd"], help="local optimizer")
     h.add_argument("--tracking-gradient", choices=["reuse", "fresh"],
                    help="CoCoL: reuse the first local gradient as ∇L(θᵏ⁺¹) (T grads/round) or draw a fresh one (T+1)")
+    c = p.add_argument_group("compression (docs/algorithms.md#compression)")
+    c.add_argument("--compression", default=None, metavar="SPEC", type=compression_spec,
+                   help="message encoding: none (float32), fp16, bf16, qsgd:BITS[:BUCKET], topk:FRACTION, "
+                        "randk:FRACTION, sign[:BUCKET], paper (the reference's 16-bit QSGD), or per stream "
+                        "STREAM=SPEC,... (e.g. theta=topk:0.05,y=qsgd:8). Default: none")
+    c.add_argument("--error-feedback", action=argparse.BooleanOptionalAction, default=None,
+                   help="public copies so biased compression converges exactly (default: on for lossy "
+                        "compressors except paper)")
+    c.add_argument("--consensus-step", type=float, default=None,
+                   help="error feedback's mixing step γ in (0, 1] (default: one suited to the compressor)")
     task.add_arguments(p.add_argument_group(f"{task.name}"))
     return p
 
 
 _OPTIMIZER_FLAGS = {"lr": "lr", "lr_final": "lr_final", "local_steps": "local_steps", "mu": "mu", "rho": "rho",
                     "rho_scaling": "rho_scaling", "outer_lr": "outer_lr", "inner": "inner",
-                    "tracking_gradient": "tracking_gradient"}
+                    "tracking_gradient": "tracking_gradient", "compression": "compression",
+                    "error_feedback": "error_feedback", "consensus_step": "consensus_step"}
+_COMPRESSION_FLAGS = ("compression", "error_feedback", "consensus_step")  # every decentralized algorithm
 
 
 def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
@@ -233,7 +254,7 @@ def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
         cls = ALGORITHMS.get(algorithm)
         takes = key in ("lr", "lr_final") or (key in ("inner", "local_steps") and cls is None) or (
             key == "inner" and cls is not None and cls.default_inner) or (
-            cls is not None and (key in cls.hyperparameters or key in cls.options))
+            cls is not None and (key in cls.hyperparameters or key in cls.options or key in _COMPRESSION_FLAGS))
         if not takes:
             raise SystemExit(f"error: --{flag.replace('_', '-')} does not apply to --algorithm {algorithm}")
         cfg[key] = value
@@ -649,7 +670,9 @@ class Session:
             traffic = [tuple(int(x) for x in g[len(names):].tolist()) for g in gathered]
         row = {"round": self.round, "steps": self.steps, "gradient_evaluations": self.gradients,
                "bytes": sum(t[0] for t in traffic), "payload_bytes": sum(t[1] for t in traffic),
-               "monitor_bytes": sum(t[2] for t in traffic), "wall_time": time.perf_counter() - self.start,
+               "monitor_bytes": sum(t[2] for t in traffic),
+               "uncompressed_bytes": sum(t[3] if len(t) > 3 else t[0] for t in traffic),
+               "wall_time": time.perf_counter() - self.start,
                "communication_seconds": 0.0 if self.centralized else opt.stats()["communication_seconds"],
                "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
         if self.robot.log_fields is not None:
