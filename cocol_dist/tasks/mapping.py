@@ -23,6 +23,7 @@ mean (a sum over 25 batch means); divide its numbers by 25 to compare.
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from dataclasses import dataclass
@@ -43,6 +44,56 @@ PAPER_LONG_SIDE = 2167          # pixels of the paper's plan's long side (experi
 PAPER_COMM_RADIUS = 1500 / math.hypot(2167, 1608)  # the paper's 1500 px over its map diagonal ≈ 0.556
 MESH_COLUMNS = 271              # the paper's evaluation grid is 201 × 271 points (every 8th pixel)
 EVAL_CHUNK = 20_000             # points per forward pass in evaluation (bounds activation memory)
+PAPER_BORDER = 30               # the paper's border_width on its 2167 px plan (experiment-spec §4.1)
+SCAN_CACHE_VERSION = 1          # bump when the lidar's output for the same settings changes
+
+
+def default_scan_cache() -> str:
+    """~/.cache/cocol_dist/scans (or under $XDG_CACHE_HOME)."""
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "cocol_dist", "scans")
+
+
+def _digest(*parts) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(part if isinstance(part, bytes) else repr(part).encode())
+    return h.hexdigest()[:32]
+
+
+def lidar_settings(lidar) -> tuple:
+    return (lidar.beams, lidar.samples_per_beam, float(lidar.beam_length), lidar.coarse_samples,
+            lidar.fine_samples, lidar.threshold, lidar.sample_exponent)
+
+
+def cached_scans(lidar, poses: np.ndarray, plan_key: str, cache_dir: Optional[str]) -> torch.Tensor:
+    """(M, points, 3) float32 scans (x, y, label) from every pose, as `lidar.scan(poses)`.
+
+    With `cache_dir`, the scans are read from `<cache_dir>/<key>.npz` when that file exists, the key
+    being a hash of the plan (`plan_key`), the poses and the lidar's settings; otherwise they are
+    computed and written there (atomically: concurrent ranks may share the directory). The file holds
+    x, y as float32 and the labels as uint8, so a cached and a computed run see identical tensors."""
+    poses = np.ascontiguousarray(poses, dtype=np.float64)
+    path = None
+    if cache_dir:
+        key = _digest(SCAN_CACHE_VERSION, plan_key, poses.shape, poses.tobytes(), lidar_settings(lidar))
+        path = os.path.join(cache_dir, f"{key}.npz")
+        if os.path.exists(path):
+            try:
+                with np.load(path) as f:
+                    xy, labels = f["xy"], f["labels"]
+                if xy.shape[:2] == labels.shape == (len(poses), lidar.points_per_scan):
+                    return torch.from_numpy(np.concatenate([xy, labels[..., None].astype(np.float32)], axis=-1))
+            except (OSError, ValueError, KeyError, EOFError):
+                pass  # unreadable or truncated: compute and rewrite it
+    scans = lidar.scan(poses)
+    xy, labels = scans[..., :2].astype(np.float32), scans[..., 2].astype(np.uint8)
+    if path:
+        os.makedirs(cache_dir, exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp.npz"
+        np.savez(tmp, xy=xy, labels=labels)
+        os.replace(tmp, path)
+    return torch.from_numpy(np.concatenate([xy, labels[..., None].astype(np.float32)], axis=-1))
 
 
 class Sine(nn.Module):
@@ -105,6 +156,7 @@ class ScanStream:
     def next(self):
         points = self.scans.shape[1]
         draw = torch.randint(self.window * points, (self.batch_size,), generator=self.generator)
+        draw = draw.to(self.scans.device)  # the generator stays on the CPU: the same draws on any device
         scan = (self.index - self.window + 1 + draw // points) % len(self.poses)  # the loop wraps around
         rows = self.scans[scan, draw % points]
         return rows[:, :2], rows[:, 2]
@@ -128,6 +180,13 @@ class World:
     val_labels: torch.Tensor
     radius: float                  # communication radius in world units
     describe: dict
+    plan_key: str = ""             # hash of the ground truth (the scan cache's key)
+    scan_cache: Optional[str] = None
+
+    def to(self, device) -> "World":
+        self.mesh_xy, self.val_xy, self.val_labels = (t.to(device) for t in (self.mesh_xy, self.val_xy,
+                                                                             self.val_labels))
+        return self
 
 
 def _stride(shape) -> int:
@@ -136,9 +195,26 @@ def _stride(shape) -> int:
 
 def predict_grid(model: nn.Module, world: World) -> np.ndarray:
     """A robot's occupancy prediction on the evaluation grid, shaped like `world.mesh_truth`."""
+    return _predict(lambda xy: model(xy).unsqueeze(0), world.mesh_xy)[0].reshape(world.mesh_truth.shape).double().numpy()
+
+
+def _predict(models, xy: torch.Tensor) -> torch.Tensor:
+    """(robots, points) predictions of `models` (points -> (robots, points)) in EVAL_CHUNK pieces."""
     with torch.no_grad():
-        out = torch.cat([model(world.mesh_xy[i:i + EVAL_CHUNK]) for i in range(0, len(world.mesh_xy), EVAL_CHUNK)])
-    return out.reshape(world.mesh_truth.shape).double().numpy()
+        return torch.cat([models(xy[i:i + EVAL_CHUNK]) for i in range(0, len(xy), EVAL_CHUNK)], dim=1).cpu()
+
+
+def evaluate_models(models, world: World) -> List[dict]:
+    """ssim, mse and val_loss of every robot's model at once: `models(xy)` maps (points, 2) to (robots, points)
+    (a StackedModel with shared_input, batched over the robots with vmap when it vectorises)."""
+    grids = _predict(models, world.mesh_xy).reshape(-1, *world.mesh_truth.shape).double().numpy()
+    with torch.no_grad():
+        bce = sum(F.binary_cross_entropy(
+            models(world.val_xy[i:i + EVAL_CHUNK]),
+            world.val_labels[i:i + EVAL_CHUNK].expand(len(grids), -1), reduction="none").sum(dim=1).double().cpu()
+            for i in range(0, len(world.val_xy), EVAL_CHUNK))
+    return [{**map_metrics(grid, world.mesh_truth), "val_loss": float(b) / len(world.val_xy)}
+            for grid, b in zip(grids, bce)]
 
 
 def map_metrics(pred: np.ndarray, truth: np.ndarray) -> dict:
@@ -185,6 +261,15 @@ class MappingTask(Task):
                        help="radio range as a fraction of the map diagonal (the paper: 1500 px of 2698)")
         g.add_argument("--val-scans", type=int, default=100,
                        help="validation scans from random free poses (the paper: 500)")
+        g.add_argument("--border", type=int, default=None,
+                       help="pixels marked occupied on every side of a --floorplan image, so that no beam leaves "
+                            "it (default: the paper's 30 px of 2167, scaled to the image's larger side)")
+        g.add_argument("--scan-cache", default=default_scan_cache(),
+                       help="directory for the lidar scans of every path, computed once per plan, path and lidar "
+                            "settings and reused by later runs ('none': compute them every run)")
+        g.add_argument("--device", default="cpu",
+                       help="torch device of the models and scans, e.g. cuda (with --backend sim or centralized; "
+                            "gloo robots exchange CPU tensors)")
 
     def algorithm_defaults(self, algorithm):
         # experiment-spec §4.9. CoCoL: the paper's text says Adam, T = 5, μ = 1e-3; its code runs SGD,
@@ -208,6 +293,9 @@ class MappingTask(Task):
         try:
             if cfg["floorplan"]:
                 plan = fp.FloorPlan(fp.load_floorplan(cfg["floorplan"]))
+                border = cfg.get("border")
+                border = round(PAPER_BORDER * max(plan.shape) / PAPER_LONG_SIDE) if border is None else border
+                plan = fp.FloorPlan(fp.add_border(plan.occupancy, border, name=f"floor plan {cfg['floorplan']}"))
                 source = os.path.abspath(cfg["floorplan"])
             else:
                 plan = fp.generate_floorplan(seed=cfg["plan_seed"], size=tuple(cfg["plan_size"]))
@@ -239,7 +327,10 @@ class MappingTask(Task):
         gx, gy = np.meshgrid(xs[::stride], ys[::stride])
         mesh_xy = torch.tensor(np.stack([gx.ravel(), gy.ravel()], 1), dtype=torch.float32)
         rng = np.random.default_rng(cfg["seed"] + 7919)  # the same validation scans on every rank
-        val = lidar.scan(ld.random_free_poses(occupancy, cfg["val_scans"], rng)).reshape(-1, 3)
+        plan_key = _digest(occupancy.shape, np.packbits(occupancy >= 0.5).tobytes())
+        scan_cache = None if str(cfg.get("scan_cache", "none")).lower() in ("", "none") else cfg["scan_cache"]
+        val = cached_scans(lidar, ld.random_free_poses(occupancy, cfg["val_scans"], rng), plan_key,
+                           scan_cache).reshape(-1, 3)
         diagonal = math.hypot(*occupancy.shape)
         describe = {"source": f"{source}; paths: {paths}", "plan_shape": list(occupancy.shape),
                     "free_fraction": float((occupancy < 0.5).mean()), "poses_per_robot": [len(p) for p in poses],
@@ -250,27 +341,34 @@ class MappingTask(Task):
         self._plan, self._waypoints = plan, waypoints
         return World(occupancy=occupancy, poses=poses, lidar=lidar, mesh_xy=mesh_xy,
                      mesh_truth=occupancy[::stride, ::stride].astype(np.float64),
-                     val_xy=torch.tensor(val[:, :2], dtype=torch.float32),
-                     val_labels=torch.tensor(val[:, 2], dtype=torch.float32),
-                     radius=cfg["comm_radius"] * diagonal, describe=describe)
+                     val_xy=val[:, :2].contiguous(), val_labels=val[:, 2].contiguous(),
+                     radius=cfg["comm_radius"] * diagonal, describe=describe, plan_key=plan_key,
+                     scan_cache=scan_cache)
 
-    def _streams(self, cfg, world, robots: List[int]) -> List[ScanStream]:
+    def _streams(self, cfg, world, robots: List[int], device="cpu") -> List[ScanStream]:
         out = []
         for i in robots:
-            scans = torch.tensor(world.lidar.scan(world.poses[i]), dtype=torch.float32)
+            scans = cached_scans(world.lidar, world.poses[i], world.plan_key, world.scan_cache).to(device)
             out.append(ScanStream(world.poses[i], scans, cfg["window"], cfg["scans_per_round"],
                                   cfg["batch_size"], seed=cfg["seed"] * 1000 + i + 1))
         return out
+
+    @staticmethod
+    def _device(cfg) -> torch.device:
+        device = torch.device(cfg.get("device") or "cpu")
+        if device.type != "cpu":
+            if cfg.get("backend", "gloo") == "gloo" and cfg["algorithm"] != CENTRALIZED:
+                raise SystemExit(f"error: --device {device} needs --backend sim (or --algorithm centralized): "
+                                 "gloo robots exchange CPU tensors")
+            if device.type == "cuda" and not torch.cuda.is_available():
+                raise SystemExit(f"error: --device {device}: torch finds no CUDA device on this machine")
+        return device
 
     def _model(self, world):
         return FourierNet(input_scale=PAPER_LONG_SIDE / max(world.occupancy.shape))
 
     def _evaluate(self, model, world):
-        with torch.no_grad():
-            bce = sum(float(F.binary_cross_entropy(model(world.val_xy[i:i + EVAL_CHUNK]),
-                                                   world.val_labels[i:i + EVAL_CHUNK], reduction="sum"))
-                      for i in range(0, len(world.val_xy), EVAL_CHUNK))
-        return {**map_metrics(predict_grid(model, world), world.mesh_truth), "val_loss": bce / len(world.val_xy)}
+        return evaluate_models(lambda xy: model(xy).unsqueeze(0), world)[0]
 
     def topology(self, cfg, n):
         return self._disk
@@ -308,8 +406,10 @@ class MappingTask(Task):
         # centralized: one process learns from every robot's scans (all files in --trajectories)
         world = self.world(cfg, None if centralized and cfg["trajectories"] else CENTRALIZED_ROBOTS
                            if centralized else n)
-        streams = self._streams(cfg, world, range(len(world.poses)) if centralized else [rank])
-        model = self._model(world)
+        device = self._device(cfg)
+        world.to(device)
+        streams = self._streams(cfg, world, range(len(world.poses)) if centralized else [rank], device)
+        model = self._model(world).to(device)
         begin_round, log_fields = self._common(cfg, world, n, streams)
 
         def next_loss():
@@ -324,26 +424,25 @@ class MappingTask(Task):
                      load_state=lambda states: [s.load_state(x) for s, x in zip(streams, states)])
 
     def team(self, cfg, n, vectorize=False):
-        world = self.world(cfg, n)
-        streams = self._streams(cfg, world, range(n))
-        template = self._model(world)
+        device = self._device(cfg)
+        world = self.world(cfg, n).to(device)
+        streams = self._streams(cfg, world, range(n), device)
+        template = self._model(world).to(device)
         model = StackedModel(template, n, vectorize=vectorize)
         begin_round, log_fields = self._common(cfg, world, n, streams)
 
         def next_loss():
             xs, ys = zip(*(s.next() for s in streams))
             out = model(torch.stack(xs))  # (robots, batch)
-            return sum(F.binary_cross_entropy(out[i], y) for i, y in enumerate(ys))
+            # the sum of the robots' own mean BCEs, in one call
+            return F.binary_cross_entropy(out, torch.stack(ys), reduction="none").mean(dim=1).sum()
 
         def evaluate():
-            rows = []
-            for i in range(n):
-                template.load_state_dict(model.robot_state_dict(i))
-                rows.append(self._evaluate(template, world))
-            return rows
+            return evaluate_models(lambda xy: model(xy, shared_input=True), world)
 
         return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=world.describe,
-                     save=lambda i: model.robot_state_dict(i), begin_round=begin_round, log_fields=log_fields,
+                     save=lambda i: {k: v.cpu() for k, v in model.robot_state_dict(i).items()},
+                     begin_round=begin_round, log_fields=log_fields,
                      write_files=self._write_world,
                      state=lambda: [s.state() for s in streams],
                      load_state=lambda states: [s.load_state(x) for s, x in zip(streams, states)])
@@ -414,7 +513,7 @@ def robot_map(run_dir: str, robot: int = 0) -> np.ndarray:
     path = os.path.join(run_dir, "models", f"robot{robot}.pt")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} is missing: did the run finish (robots: {cfg.get('robots')})?")
-    model.load_state_dict(torch.load(path, weights_only=True))
+    model.load_state_dict(torch.load(path, weights_only=True, map_location="cpu"))
     return predict_grid(model, world)
 
 

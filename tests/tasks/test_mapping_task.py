@@ -9,13 +9,14 @@ import torch
 
 from cocol_dist import topology as topo
 from cocol_dist.data import floorplan as fp, trajectories as tr
+from cocol_dist.codec import aligned
 from cocol_dist.network import HEADER_BYTES
 from cocol_dist.runner import run
 from cocol_dist.tasks.mapping import FourierNet, MappingTask, ScanStream, _DiskSchedule, _Positions, draw_maps
 from harness import run_group
 
 SMALL = ["--scans-per-robot", "240", "--window", "40", "--scans-per-round", "5", "--batch-size", "256",
-         "--val-scans", "4", "--no-progress", "--threads", "1"]
+         "--val-scans", "4", "--no-progress", "--threads", "1", "--scan-cache", "none"]
 
 
 def test_fourier_net_is_the_papers():
@@ -71,8 +72,10 @@ def test_seven_robots_map_together_over_gloo(tmp_path):
     task = MappingTask()
     world = task.world({**config, "floorplan": str(out / "floorplan.png"), "trajectories": str(out / "trajectories")}, 7)
     schedule = _DiskSchedule(_Positions(world.poses, 40, 5), world.radius)
-    per_message = 2 * 25601 * 4 + HEADER_BYTES
-    assert rows[-1]["bytes"] == sum(2 * schedule(k).number_of_edges() * per_message for k in range(6))
+    messages = sum(2 * schedule(k).number_of_edges() for k in range(6))
+    per_stream = aligned(25601 * 4)  # float32 vectors, each padded to the codec's alignment
+    assert rows[-1]["payload_bytes"] == messages * 2 * per_stream
+    assert rows[-1]["bytes"] >= messages * (2 * per_stream + HEADER_BYTES)  # + the one-off hellos
     assert config["graph"]["time_varying"] and (out / "floorplan.png").exists()
     assert sorted(os.listdir(out / "trajectories")) == [f"{i}.npy" for i in range(1, 8)]
     assert sorted(os.listdir(out / "models")) == [f"robot{i}.pt" for i in range(7)]
@@ -122,3 +125,72 @@ def test_a_resumed_run_repeats_the_uninterrupted_one(tmp_path):
     keys = ("round", "ssim_mean", "val_loss_mean", "bytes", "disconnected_rounds", "consensus_error")
     rows = [[{k: json.loads(line)[k] for k in keys} for line in open(tmp_path / d / "log.jsonl")] for d in "ab"]
     assert rows[0] == rows[1] and len(rows[0]) == 4
+
+
+def test_scan_cache_returns_what_the_lidar_computes(tmp_path):
+    from cocol_dist.data.lidar import Lidar2D
+    from cocol_dist.tasks.mapping import cached_scans
+    plan = fp.generate_floorplan(seed=1)
+    poses = tr.interpolate(fp.normalized_to_world(tr.generate_trajectories(plan, robots=1, scenario="high")[0],
+                                                  plan.shape))[:60]
+    lidar = Lidar2D(plan)
+    cache = tmp_path / "scans"
+    first = cached_scans(lidar, poses, "plan-a", str(cache))
+    assert len(list(cache.iterdir())) == 1
+    computed = torch.tensor(lidar.scan(poses), dtype=torch.float32)
+    assert torch.equal(first, computed)
+    (cached,) = cache.iterdir()
+    stamp = cached.stat().st_mtime_ns
+    again = cached_scans(lidar, poses, "plan-a", str(cache))  # read back, not recomputed
+    assert torch.equal(again, computed) and cached.stat().st_mtime_ns == stamp
+    # another plan, other poses or other lidar settings get their own file
+    cached_scans(lidar, poses, "plan-b", str(cache))
+    cached_scans(lidar, poses[:-1], "plan-a", str(cache))
+    cached_scans(Lidar2D(plan, beams=10), poses, "plan-a", str(cache))
+    assert len(list(cache.iterdir())) == 4
+    cached.write_bytes(b"truncated")  # a damaged file is recomputed
+    assert torch.equal(cached_scans(lidar, poses, "plan-a", str(cache)), computed)
+    assert torch.equal(cached_scans(lidar, poses, "plan-a", None), computed)  # no cache
+
+
+def test_batched_evaluation_matches_each_robot_alone():
+    from cocol_dist.team import StackedModel
+    from cocol_dist.tasks.mapping import evaluate_models
+    task = MappingTask()
+    cfg = vars(__import__("cocol_dist.runner", fromlist=["build_parser"]).build_parser(task).parse_args(SMALL))
+    world = task.world({**cfg, "algorithm": "cocol"}, 3)
+    torch.manual_seed(0)
+    template = task._model(world)
+    for vectorize in (False, True):
+        team = StackedModel(template, 3, vectorize=vectorize)
+        with torch.no_grad():
+            for p in team.parameters():
+                p.add_(0.05 * torch.randn_like(p))  # three different models
+        rows = evaluate_models(lambda xy: team(xy, shared_input=True), world)
+        for i, row in enumerate(rows):
+            single = task._model(world)
+            single.load_state_dict(team.robot_state_dict(i))
+            alone = task._evaluate(single, world)
+            for key in ("ssim", "mse", "val_loss"):
+                assert row[key] == pytest.approx(alone[key], rel=1e-4, abs=1e-6), (vectorize, i, key)
+
+
+def test_floorplan_border_and_device_checks(tmp_path):
+    occupancy = np.zeros((120, 200))
+    occupancy[:, 100] = 1.0
+    occupancy[50:70, 100] = 0.0  # a door
+    fp.save_floorplan(occupancy, tmp_path / "plan.png")
+    task = MappingTask()
+    from cocol_dist.runner import build_parser
+    cfg = vars(build_parser(task).parse_args(SMALL + ["--floorplan", str(tmp_path / "plan.png"), "--robots", "2"]))
+    world = task.world({**cfg, "algorithm": "cocol"}, 2)
+    border = round(30 * 200 / 2167)  # the paper's 30 px of 2167, scaled
+    assert world.occupancy[:border].all() and world.occupancy[:, -border:].all()
+    assert not world.occupancy[border:-border, border:100].any()
+    world = task.world({**cfg, "algorithm": "cocol", "border": 5}, 2)
+    assert world.occupancy[:5].all() and not world.occupancy[5, 5:100].any()
+    with pytest.raises(SystemExit, match="needs --backend sim"):
+        MappingTask._device({**cfg, "algorithm": "cocol", "backend": "gloo", "device": "cuda"})
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="no CUDA device"):
+            MappingTask._device({**cfg, "algorithm": "cocol", "backend": "sim", "device": "cuda"})
