@@ -35,6 +35,8 @@ __all__ = [
     "Rect",
     "load_floorplan",
     "save_floorplan",
+    "add_border",
+    "default_border",
     "generate_floorplan",
     "grid_axes",
     "pixel_to_world",
@@ -167,6 +169,15 @@ def load_floorplan(
             + (f" after a border of {border_width}" if border_width else "")
         )
     return occupancy
+
+
+#: The paper's border_width (30 px) over its plan's larger side (2167 px).
+PAPER_BORDER_FRACTION = 30 / 2167
+
+
+def default_border(shape: Sequence[int]) -> int:
+    """The paper's border scaled to a plan's larger side: 30 px on its 1608 x 2167 plan."""
+    return int(round(PAPER_BORDER_FRACTION * max(shape)))
 
 
 def add_border(occupancy: np.ndarray, border_width: int, name: str = "occupancy") -> np.ndarray:

@@ -50,6 +50,8 @@ from scipy.sparse import csgraph
 
 from .floorplan import (
     FloorPlan,
+    add_border,
+    default_border,
     density_function,
     normalized_to_world,
     pixel_to_world,
@@ -566,7 +568,9 @@ def generate_trajectories(
     spacing = WAYPOINT_SPACING_FRACTION * side if waypoint_spacing is None else float(waypoint_spacing)
     rng = np.random.default_rng(seed)
 
-    planner = _Planner(plan.occupancy, clearance)
+    # plan on the occupancy with the paper's border (scaled), which the mapping task adds to a loaded
+    # plan: paths made for a plan without one stay usable with it
+    planner = _Planner(add_border(plan.occupancy, default_border(shape)), clearance)
     labels = _region_labels(plan, planner)
     cells = _partition(planner, robots, rng)
     usable = np.flatnonzero(planner.usable)

@@ -44,7 +44,6 @@ PAPER_LONG_SIDE = 2167          # pixels of the paper's plan's long side (experi
 PAPER_COMM_RADIUS = 1500 / math.hypot(2167, 1608)  # the paper's 1500 px over its map diagonal ≈ 0.556
 MESH_COLUMNS = 271              # the paper's evaluation grid is 201 × 271 points (every 8th pixel)
 EVAL_CHUNK = 20_000             # points per forward pass in evaluation (bounds activation memory)
-PAPER_BORDER = 30               # the paper's border_width on its 2167 px plan (experiment-spec §4.1)
 SCAN_CACHE_VERSION = 1          # bump when the lidar's output for the same settings changes
 
 
@@ -294,7 +293,7 @@ class MappingTask(Task):
             if cfg["floorplan"]:
                 plan = fp.FloorPlan(fp.load_floorplan(cfg["floorplan"]))
                 border = cfg.get("border")
-                border = round(PAPER_BORDER * max(plan.shape) / PAPER_LONG_SIDE) if border is None else border
+                border = fp.default_border(plan.shape) if border is None else border
                 plan = fp.FloorPlan(fp.add_border(plan.occupancy, border, name=f"floor plan {cfg['floorplan']}"))
                 source = os.path.abspath(cfg["floorplan"])
             else:
@@ -527,19 +526,25 @@ def draw_world(run_dir: str, out_png: str) -> str:
     """The ground-truth plan with every robot's path (and its start) drawn on it."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from ..data import floorplan as fp, trajectories as tr
     _, world, _ = load_run_world(run_dir)
-    fig = Figure(figsize=(7, 7 * world.occupancy.shape[0] / world.occupancy.shape[1] + 0.6))
+    shape = world.occupancy.shape
+    seen = tr.coverage([fp.world_to_normalized(p, shape) for p in world.poses], world.occupancy)
+    sight = tr.COVERAGE_RANGE_FRACTION * max(shape)
+    fig = Figure(figsize=(7, 7 * shape[0] / shape[1] + 0.8))
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    ax.imshow(world.occupancy, cmap="gray_r", extent=_extent(world.occupancy.shape), vmin=0, vmax=1)
+    ax.imshow(world.occupancy, cmap="gray_r", extent=_extent(shape), vmin=0, vmax=1)
     for i, path in enumerate(world.poses):
-        ax.plot(path[:, 0], path[:, 1], linewidth=1.4, color=f"C{i % 10}", label=f"robot {i}")
+        ax.plot(path[:, 0], path[:, 1], linewidth=1.4, color=f"C{i % 10}",
+                label=f"robot {i}: sees {seen['robot'][i]:.0%}, {seen['exclusive'][i]:.0%} of it alone")
         ax.plot(*path[0], marker="o", color=f"C{i % 10}")
-    ax.set_title("ground truth and the robots' paths")
-    ax.legend(loc="upper right", fontsize="x-small", ncol=2)
+    ax.set_title(f"ground truth and the robots' paths (dot: start)\nthe team sees {seen['team']:.0%} of the free "
+                 f"space (line of sight within {sight:.0f} px)", fontsize="medium")
+    ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.01), fontsize="x-small", ncol=2, frameon=False)
     ax.set_axis_off()
     fig.tight_layout()
-    fig.savefig(out_png, dpi=110)
+    fig.savefig(out_png, dpi=110, bbox_inches="tight")
     return out_png
 
 
