@@ -449,6 +449,19 @@ def consensus_error(vectors: List[torch.Tensor]) -> float:
     return float(rms / mean.norm().clamp_min(1e-30))
 
 
+def _broadcast_text(text: str, src: int) -> str:
+    """Rank src's text on every rank, as raw UTF-8 bytes (nothing received from a peer is unpickled)."""
+    import torch.distributed as dist
+    size = runtime.broadcast_int(len(text.encode()), src)
+    if size == 0:
+        return ""
+    buf = torch.zeros(size, dtype=torch.uint8)
+    if dist.get_rank() == src:
+        buf.copy_(torch.frombuffer(bytearray(text.encode()), dtype=torch.uint8))
+    dist.broadcast(buf, src)
+    return bytes(buf.tolist()).decode(errors="replace")
+
+
 def final_summary(row: dict, task: Task) -> str:
     """The figures a run is for, from its last log row: the primary metric over the robots' final
     models (mean and worst robot) and the megabytes all robots sent."""
@@ -556,12 +569,10 @@ class Session:
         first = runtime.allreduce_min_int(self.rank if error is not None else self.n)
         if first == self.n:
             return result
-        import torch.distributed as dist
-        box = [message]
-        dist.broadcast_object_list(box, src=first)
         if self.rank == first and not isinstance(error, SystemExit):
+            _broadcast_text(message, first)
             raise error
-        raise SystemExit(box[0]) from None
+        raise SystemExit(_broadcast_text(message if self.rank == first else "", first)) from None
 
     def _join_team(self):
         args = self.args  # the team's size and kind were checked against the flags in check_flags
