@@ -365,3 +365,24 @@ def test_bad_waypoint_files_are_named(tmp_path):
     np.save(bad / "1.npy", np.array([{"x": 1}] * 4, dtype=object))  # needs pickle: not a plain array
     with pytest.raises(ValueError, match=r"waypoint file .*1\.npy: not a numeric \.npy array \("):
         tr.load_waypoints(bad)
+
+
+class _BrokenOnRank1(MNISTTask):
+    def robot(self, cfg, rank, n):
+        if rank == 1:
+            raise RuntimeError("sensor driver crashed\nsecond line of detail")
+        return super().robot(cfg, rank, n)
+
+
+def _broken_robot(rank, n, argv):
+    return runner.run(_BrokenOnRank1(), argv)
+
+
+def test_an_unexpected_setup_exception_keeps_its_traceback_and_the_others_name_the_rank(mnist_dir, tmp_path):
+    argv = ["--split", "iid", "--rounds", "2", "--no-progress", "--out", str(tmp_path / "r"), "--data-dir", mnist_dir]
+    t0 = time.monotonic()
+    errors = run_group(_broken_robot, 3, argv, timeout=120, comm_timeout=60, expect_failure=True)
+    assert time.monotonic() - t0 < 45
+    assert errors[1] == ("RuntimeError", "sensor driver crashed\nsecond line of detail")  # the original exception
+    for r in (0, 2):
+        assert errors[r] == ("SystemExit", "error: rank 1 failed during setup: RuntimeError: sensor driver crashed")
