@@ -266,9 +266,34 @@ class MappingTask(Task):
         g.add_argument("--scan-cache", default=default_scan_cache(),
                        help="directory for the lidar scans of every path, computed once per plan, path and lidar "
                             "settings and reused by later runs ('none': compute them every run)")
+        g.add_argument("--schedule-rounds", type=int, default=None,
+                       help="length of the lr decay, when longer than --rounds: the run is then the first --rounds "
+                            "rounds of a --schedule-rounds run (its lr_final is set to the schedule's value at the "
+                            "last round run), e.g. a fraction of the paper's 4000 rounds")
         g.add_argument("--device", default="cpu",
                        help="torch device of the models and scans, e.g. cuda (with --backend sim or centralized; "
                             "gloo robots exchange CPU tensors)")
+
+    def configure(self, args):
+        """--schedule-rounds K > --rounds R: make the log decay over R rounds the first R rounds of the decay
+        over K (lr_k = lr·(lr_final/lr)^(k/(K−1)) for k < R), by ending it at that decay's round R − 1."""
+        if args.schedule_rounds is None:
+            return
+        if args.schedule_rounds < args.rounds:
+            raise SystemExit(f"error: --schedule-rounds {args.schedule_rounds} is shorter than --rounds {args.rounds}")
+        if args.algorithm != CENTRALIZED and args.algorithm not in self._algorithms():
+            return
+        defaults = self.algorithm_defaults(args.algorithm)
+        lr = args.lr if args.lr is not None else defaults.get("lr")
+        lr_final = args.lr_final if args.lr_final is not None else defaults.get("lr_final")
+        if lr is None or lr_final is None or args.rounds <= 1:
+            return  # no decay to cut
+        args.lr_final = lr * (lr_final / lr) ** ((args.rounds - 1) / (args.schedule_rounds - 1))
+
+    @staticmethod
+    def _algorithms():
+        from ..algorithms import ALGORITHMS
+        return ALGORITHMS
 
     def algorithm_defaults(self, algorithm):
         # experiment-spec §4.9. CoCoL: the paper's text says Adam, T = 5, μ = 1e-3; its code runs SGD,

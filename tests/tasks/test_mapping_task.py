@@ -194,3 +194,19 @@ def test_floorplan_border_and_device_checks(tmp_path):
     if not torch.cuda.is_available():
         with pytest.raises(SystemExit, match="no CUDA device"):
             MappingTask._device({**cfg, "algorithm": "cocol", "backend": "sim", "device": "cuda"})
+
+
+def test_schedule_rounds_make_a_run_the_prefix_of_a_longer_one():
+    from cocol_dist.runner import build_parser, log_decay
+    task = MappingTask()
+    args = build_parser(task).parse_args(["--rounds", "30", "--schedule-rounds", "4000", "--algorithm", "dinno"])
+    task.configure(args)
+    full, prefix = log_decay(1e-3, 1e-4, 4000), log_decay(1e-3, args.lr_final, 30)
+    for k in range(30):
+        assert prefix(k) == pytest.approx(full(k), rel=1e-12)
+    assert args.lr_final == pytest.approx(1e-3 * 0.1 ** (29 / 3999))
+    args = build_parser(task).parse_args(["--rounds", "30", "--schedule-rounds", "4000", "--algorithm", "dsgt"])
+    task.configure(args)
+    assert args.lr_final is None  # DSGT's step is constant: nothing to cut
+    with pytest.raises(SystemExit, match="shorter than --rounds"):
+        task.configure(build_parser(task).parse_args(["--rounds", "30", "--schedule-rounds", "20"]))
