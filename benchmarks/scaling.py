@@ -2,6 +2,8 @@
 
     python benchmarks/scaling.py                                    # N = 10 20 50 100, target 0.93
     python benchmarks/scaling.py --robots 10 20 --gloo-up-to 20     # also through real gloo processes
+    python benchmarks/scaling.py --compression paper                # the paper's 16-bit QSGD messages
+                                                                    # (writes scaling-paper.md)
 
 Setup as in the paper: one random geometric graph per N with algebraic connectivity 1 ± 0.01 (computed
 exactly), shared by all algorithms; "at most two classes per robot" split (labels sorted, equal
@@ -41,6 +43,8 @@ def command(alg, n, backend, args, out):
             "--stop-at", str(args.target), "--no-progress", "--out", out]
     if args.data_dir:
         base += ["--data-dir", args.data_dir]
+    if args.compression != "none":
+        base += ["--compression", args.compression]
     if backend == "sim":
         return [sys.executable] + base + ["--backend", "sim", "--robots", str(n)]
     return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(n)] + base
@@ -59,7 +63,15 @@ def main():
     ap.add_argument("--runs", default=os.path.join(ROOT, "runs", "scaling"))
     ap.add_argument("--out", default=os.path.join(ROOT, "docs", "results"))
     ap.add_argument("--report-only", action="store_true", help="rewrite scaling.md from the finished runs")
+    ap.add_argument("--compression", default="none",
+                    help="message compression of every run (e.g. paper: the reference's 16-bit QSGD); runs and "
+                         "page get the spec as a suffix")
     args = ap.parse_args()
+    if args.compression != "none":
+        tag = args.compression.replace(":", "")
+        args.runs, args.page = args.runs + "-" + tag, f"scaling-{tag}.md"
+    else:
+        args.page = "scaling.md"
     if args.report_only:
         write_markdown(args)
         return
@@ -85,7 +97,10 @@ def main():
 
 
 def settings(args) -> dict:
-    return {"target": args.target, "max_rounds": args.max_rounds, "seed": args.seed, "data_dir": args.data_dir}
+    out = {"target": args.target, "max_rounds": args.max_rounds, "seed": args.seed, "data_dir": args.data_dir}
+    if args.compression != "none":
+        out["compression"] = args.compression
+    return out
 
 
 def read_done(path) -> dict:
@@ -139,7 +154,15 @@ def write_markdown(args):
         [f"--robots {' '.join(map(str, args.robots))}", f"--algorithms {' '.join(args.algorithms)}",
          f"--target {args.target}", f"--max-rounds {args.max_rounds}", f"--seed {args.seed}"]
         + ([f"--gloo-up-to {args.gloo_up_to}"] if args.gloo_up_to else [])
-        + ([f"--data-dir {args.data_dir}"] if args.data_dir else []))
+        + ([f"--data-dir {args.data_dir}"] if args.data_dir else [])
+        + ([f"--compression {args.compression}"] if args.compression != "none" else []))
+    messages = ("float32 messages without quantization" if args.compression == "none" else
+                f"messages compressed with `{args.compression}`"
+                + (" (the reference's 16-bit QSGD: 65535 levels and a sign, 17 bits an entry on the wire, one "
+                   "norm per vector or tensor, no error feedback; the paper counted 16 bits an entry)"
+                   if args.compression == "paper" else ""))
+    bits_note = (" — the paper also used 16-bit messages (half our bytes per entry)" if args.compression == "none"
+                 else "")
     versus = []
     for n in args.robots:
         c, d = hits.get(("sim", n, "cocol")), hits.get(("sim", n, "dinno"))
@@ -151,14 +174,14 @@ def write_markdown(args):
 Produced by `{cmd}` on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}.
 Data: {source}. Split "two-classes" (labels sorted, N equal contiguous chunks: at most two classes per
 robot, three for a few robots at N = 10 on this data). Hyperparameters: the paper codebase's (MNIST,
-experiment-spec §3.4/§3.6), float32 messages without quantization, 64-byte header per message.
+experiment-spec §3.4/§3.6), {messages}, 48-byte header per message.
 
 **Threshold.** The paper reports 95 % on the full 60k/10k MNIST. With only the offline 10k test set (8,333
 training images, 1,667 for validation) we use {args.target:.0%} for every algorithm: a level the
 methods can reach within the round budget on this smaller training set (see the final accuracies
 below and mnist.md), while the differences between them remain visible. Our figures are
-therefore not comparable to the paper's in absolute value — the paper also used 16-bit messages (half
-our bytes per entry) — only the ordering and the growth with N are.
+therefore not comparable to the paper's in absolute value{bits_note} — only the ordering and the growth with
+N are.
 
 **Bandwidth** = algorithm traffic summed over all robots (headers included) up to the first evaluation
 (every 20 rounds) at which the mean validation accuracy over robots reached the threshold.
@@ -183,7 +206,7 @@ reaches the target in fewer than half of DiNNO's rounds.
 {graph_lines}
 """
     os.makedirs(args.out, exist_ok=True)
-    with open(os.path.join(args.out, "scaling.md"), "w") as f:
+    with open(os.path.join(args.out, args.page), "w") as f:
         f.write(text)
 
 

@@ -10,7 +10,7 @@ always uses its own x exactly, as the reference code does).
 With error feedback (CHOCO-SGD; BEER for the trackers) every robot i keeps a public copy x̂ᵢ of each
 stream that it and its neighbours update identically:
 
-    qᵢ = C(xᵢ − x̂ᵢ)            (the only thing sent)
+    qᵢ = C(xᵢ − x̂ᵢ)            (the only thing sent; an unbiased C of variance ω counts 1/(1 + ω) of it)
     x̂ᵢ ← x̂ᵢ + qᵢ              (on the sender, and on every neighbour from the received bytes)
 
 and a received x_j is replaced by xᵢ + γ (x̂ⱼ − x̂ᵢ), so that
@@ -71,6 +71,8 @@ class MessageCodec:
         self.plain = not self.error_feedback and all(c.lossless for c in self.compressors)
         self.item = torch.empty((), dtype=dtype).element_size()
         self._sizes = [aligned(c.wire_bytes(d)) for c in self.compressors]
+        # error feedback needs a contractive C: an unbiased compressor of variance ω is scaled by 1/(1 + ω)
+        self._ef_scale = [1.0 / (1.0 + c.variance_bound(d)) for c in self.compressors]
         self._resync_size = aligned(d * self.item)
         # error-feedback state: own public copies (R, d) per stream; neighbours' copies (gloo) by rank
         self.public: Optional[List[torch.Tensor]] = None
@@ -118,6 +120,8 @@ class MessageCodec:
                     assert self.public is not None
                     buf = comp.encode(x - self.public[k][r], seed)
                     q = comp.decode(buf, self.d, seed, self.dtype)
+                    if self._ef_scale[k] != 1.0:
+                        q.mul_(self._ef_scale[k])
                     if not bool(torch.isfinite(q).all()):
                         mask |= 1 << k
                     self.public[k][r].add_(q)
@@ -161,7 +165,10 @@ class MessageCodec:
                 seed = stream_seed(self.seed, self.names, name, round, sender)
                 if self.error_feedback:
                     value = copies[k] if copies is not None else torch.zeros(self.d, dtype=self.dtype)
-                    comp.decode_add_(value, part, 1.0, seed)
+                    q = comp.decode(part, self.d, seed, self.dtype)
+                    if self._ef_scale[k] != 1.0:
+                        q.mul_(self._ef_scale[k])
+                    value.add_(q)
                 else:
                     value = comp.decode(part, self.d, seed, self.dtype)
             out.append(value)

@@ -116,6 +116,11 @@ class Compressor(abc.ABC):
     def decode(self, buf: torch.Tensor, d: int, seed: int, dtype: torch.dtype) -> torch.Tensor:
         """C(x) as a (d,) tensor of `dtype`, from `encode`'s bytes and the same seed."""
 
+    def variance_bound(self, d: int) -> float:
+        """ω with E‖C(x) − x‖² ≤ ω‖x‖² for an unbiased compressor (0 for a lossless one). Error
+        feedback applies C/(1 + ω), which is contractive whatever ω (Koloskova et al. 2019)."""
+        return 0.0
+
     def decode_add_(self, out: torch.Tensor, buf: torch.Tensor, weight: float, seed: int) -> torch.Tensor:
         """out += weight · C(x)."""
         return out.add_(self.decode(buf, out.numel(), seed, out.dtype), alpha=weight)
@@ -216,6 +221,16 @@ class QSGD(Compressor):
 
     def bind(self, dtype, tensor_sizes):
         return QSGD(self.bits, self.bucket, self.levels, tensor_sizes, self.spec)
+
+    def variance_bound(self, d):
+        if self.bucket == "vector":
+            size = d
+        elif self.bucket == "tensor":
+            size = max(self._buckets.tensor_sizes) if sum(self._buckets.tensor_sizes) == d else d
+        else:
+            size = min(int(self.bucket), d)
+        s = self.levels
+        return min(size / s ** 2, size ** 0.5 / s)  # QSGD's bound (Alistarh et al. 2017, Lemma 3.1)
 
     def wire_bytes(self, d):
         return packed_bytes(d, self.bits) + NORM_BYTES * self._buckets.count(d)

@@ -38,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check(args) -> None:
     """The flags' own ranges (lr and the topology are checked by the library itself, before any round)."""
-    if args.rounds < 1 or args.dim < 1 or args.print_every < 1:
-        raise SystemExit("error: --rounds, --dim and --print-every must be >= 1")
+    if args.rounds < 0 or args.dim < 1 or args.print_every < 1:
+        # --rounds 0 is allowed: benchmarks/wire_bytes.py measures a team's fixed cost with it
+        raise SystemExit("error: --rounds must be >= 0, --dim and --print-every >= 1")
 
 
 def main(argv=None) -> None:

@@ -347,5 +347,6 @@ def test_the_quadratic_demos_bad_flags_are_one_line(capsys):
     demo = _demo_module()
     with pytest.raises(SystemExit, match=r"argument --lr: expected a finite number, got 'nan'"):
         demo.build_parser().parse_args(["--lr", "nan"])
-    with pytest.raises(SystemExit, match="--rounds, --dim and --print-every must be >= 1"):
-        demo.check(demo.build_parser().parse_args(["--rounds", "0"]))
+    with pytest.raises(SystemExit, match="--rounds must be >= 0, --dim and --print-every >= 1"):
+        demo.check(demo.build_parser().parse_args(["--rounds", "-1"]))
+    demo.check(demo.build_parser().parse_args(["--rounds", "0"]))  # a team's fixed cost (wire_bytes.py)
