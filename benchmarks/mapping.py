@@ -270,13 +270,17 @@ def speed(args):
                 "--no-progress", "--floorplan", os.path.join(DATA, "floor_img.png"), "--trajectories",
                 os.path.join(DATA, PATHS["low"]), "--batch-size", str(args.batch_size), "--window", "400",
                 "--val-scans", "500"]
-        print("probing the baseline", args.baseline, flush=True)
-        before = probe(tree, base, env)
         cache = tempfile.mkdtemp(prefix="mapping-scans-")
         now = base + ["--scan-cache", cache]
-        print("probing this checkout (filling the scan cache, then from it)", flush=True)
+        print("probing this checkout, filling the scan cache", flush=True)
         first = probe(ROOT, now, env, rounds=1)
-        after = probe(ROOT, now, env)
+        befores, afters = [], []
+        for k in range(args.repeats):  # alternate, and keep each one's fastest: the cores are shared
+            print(f"probing the baseline {args.baseline} and this checkout ({k + 1} of {args.repeats})", flush=True)
+            befores.append(probe(tree, base, env))
+            afters.append(probe(ROOT, now, env))
+        before = {key: min(p[key] for p in befores) for key in befores[0]}
+        after = {key: min(p[key] for p in afters) for key in afters[0]}
         shutil.rmtree(cache)
     finally:
         shutil.rmtree(tree, ignore_errors=True)
@@ -286,7 +290,7 @@ def speed(args):
     grows = scaling(args)
     result = {"baseline": args.baseline, "before": before, "after_first_run": first, "after": after,
               "components": parts, "scaling": grows, "cpus": os.cpu_count(), "machine": platform.machine(),
-              "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d"),
+              "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d"), "repeats": args.repeats,
               "command": f"python benchmarks/mapping.py --speed --baseline {args.baseline}"}
     os.makedirs(os.path.join(args.out, "mapping"), exist_ok=True)
     with open(os.path.join(args.out, "mapping", "speed.json"), "w") as f:
@@ -327,7 +331,8 @@ def _speed_section(args) -> str:
     per_round = lambda r, every: r["train_round_s"] + r["evaluate_s"] / every  # noqa: E731
     lines = [f"Measured by `{s['command']}` on {s['cpus']} CPU cores ({s['machine']}), {s['date']}, one torch "
              f"thread, in one invocation (load average then: {', '.join(f'{x:.1f}' for x in s['load_average'])}: "
-             "the cores were shared with other jobs, so absolute times are upper bounds). Setting: 7 robots, "
+             f"the cores were shared with other jobs, so before and after were probed alternately "
+             f"{s.get('repeats', 1)} times each and the fastest of each is shown). Setting: 7 robots, "
              f"CoCoL with Adam and T = 5 ({a['gradients_per_round']:.0f} gradients per robot per round), "
              f"{args.batch_size:,}-point batches, 500 validation scans, the 201 × 271 SSIM grid.", "",
              f"| | before ({s['baseline']}) | after, first run (scans computed, cached) | after (scans from the cache) |",
@@ -444,11 +449,22 @@ Wall time per run (s, mean over seeds): {', '.join(f'{label} {sum(v) / len(v):.0
     any_run = next(iter(done.values()), None)
     data = any_run.config["data"] if any_run else {}
     fraction = args.rounds / args.schedule_rounds
+    step, window = data.get("scans_per_round", 0), data.get("window", 0)
+    poses_range = "–".join(str(v) for v in sorted({min(data.get("poses_per_robot") or [0]),
+                                                   max(data.get("poses_per_robot") or [0])}))
+    speed_json = os.path.join(args.out, "mapping", "speed.json")
+    cost = "The cost of a round is measured below (`--speed`)."
+    if os.path.exists(speed_json):
+        measured = json.load(open(speed_json))["after"]
+        per_round = measured["train_round_s"] + measured["evaluate_s"] / 20
+        cost = (f"One CoCoL round of seven robots at this scale costs {measured['train_round_s']:.1f} s here, "
+                f"{per_round:.1f} s with an evaluation every 20 rounds (measured below), so the paper's budget is "
+                f"{PAPER_ROUNDS * per_round / 3600:.1f} hours per CoCoL run on this machine, and the")
     total, total_cpu = sum(wall.values()), sum(cpu.values())
     text = f"""# Neural implicit mapping on the paper's building (Table II, Figs. 5 and 7)
 
 Produced by `{cmd}` on {os.cpu_count()} CPU cores ({platform.machine()}, shared with other jobs, runs under
-`nice`), {time.strftime('%Y-%m-%d')}; {len(done)} runs, {total / 60:.0f} min of wall time and {total_cpu / 60:.0f} min
+`nice`), {time.strftime('%Y-%m-%d')}; {len(done)} runs, {total / 60:.1f} min of wall time and {total_cpu / 60:.1f} min
 of CPU time in all (one thread per run, {args.jobs} run(s) at a time).
 Data: the paper's CubiCasa plan `{DATA}/floor_img.png` ({data.get('plan_shape')} px, the paper's 30 px
 border), its robots' paths (`tight_paths` = low heterogeneity, `minimal_overlap` = high; poses per robot
@@ -458,13 +474,12 @@ robot trains on its latest {data.get('window')} scans and moves {data.get('scans
 {data.get('batch_size')} points per gradient; radio range {data.get('comm_radius_px', 0):.0f} px.
 Simulated network (same algorithms and byte accounting as gloo), float32 messages.
 
-**Which fraction of the budget.** The paper runs 4000 rounds. One CoCoL round of seven robots at this
-scale costs about 2-3 s on these 2 shared cores (measured below), so the paper's budget is about 3 hours per
-run and 36 runs (6 settings × 2 scenarios × 3 seeds) do not fit; the benchmark ran the first
+**Which fraction of the budget.** The paper runs 4000 rounds. {cost} {len(RUNS) * len(SCENARIOS) * len(args.seeds)}
+runs ({len(RUNS)} settings × {len(SCENARIOS)} scenarios × {len(args.seeds)} seeds) do not fit; the benchmark ran the first
 **{args.rounds} rounds ({100 * fraction:.2g} % of the paper's)** of every run, with the lr schedule of the full
 4000-round run (`--schedule-rounds {args.schedule_rounds}`), evaluated every {args.eval_every} rounds. In
-{args.rounds} rounds a robot advances {args.rounds * 10} of its ~2,430 poses and has seen the scans of
-{400 + args.rounds * 10} of them, so every map covers only part of the building and every value below is
+{args.rounds} rounds a robot advances {args.rounds * step} of its {poses_range} poses and has seen the scans of
+{window + args.rounds * step} of them, so every map covers only part of the building and every value below is
 far from the paper's converged ones; what the runs show is the start of training (ordering of the
 algorithms after the same rounds and bytes). On a GPU the full budget is one command:
 `python benchmarks/mapping.py --rounds 4000 --eval-every 20 --device cuda --sim-batching vmap --jobs 1`
@@ -519,6 +534,7 @@ def main():
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--speed", action="store_true", help="measure the per-round cost before/after and scaling")
     ap.add_argument("--baseline", default="b421bd9", help="commit the speed measurement compares against")
+    ap.add_argument("--repeats", type=int, default=2, help="--speed: alternating probes of each, fastest kept")
     args = ap.parse_args()
     if args.speed:
         speed(args)
