@@ -314,6 +314,63 @@ def graph_statistics(scenario, rounds):
             "disconnected": int(schedule.disconnected_before(rounds)), "rounds": rounds}
 
 
+def paths_section(args) -> str:
+    """The paper's paths and generate_trajectories' on the same plan: coverage, overlap, length, pictures."""
+    import numpy as np
+    from cocol_dist.data import floorplan as fp, trajectories as tr
+    from cocol_dist.tasks.mapping import draw_world
+    plan = fp.load_floorplan(os.path.join(ROOT, DATA, "floor_img.png"), border_width=30)
+    pictures = os.path.join(args.out, "mapping")
+    rows = []
+    for scenario in SCENARIOS:
+        paper = tr.load_waypoints(os.path.join(ROOT, DATA, PATHS[scenario]))
+        t0 = time.perf_counter()
+        generated = tr.generate_trajectories(plan, robots=7, scenario=scenario, seed=0, scans_per_robot=2430)
+        seconds = time.perf_counter() - t0
+        folder = tempfile.mkdtemp(prefix="mapping-paths-")
+        fp.save_floorplan(plan, os.path.join(folder, "floorplan.png"))
+        tr.save_waypoints(generated, os.path.join(folder, "trajectories"))
+        draw_world(folder, os.path.join(pictures, f"generated-{scenario}.png"))
+        shutil.rmtree(folder)
+        for source, loops in ((f"paper's `{PATHS[scenario]}`", paper), (f"generated (`--scenario {scenario}`, "
+                                                                          f"{seconds:.1f} s)", generated)):
+            poses = [tr.interpolate(w) for w in loops]
+            seen = tr.coverage(poses, plan)
+            world = [fp.normalized_to_world(p, plan.shape) for p in poses]
+            length = [float(np.hypot(*np.diff(p, axis=0).T).sum()) for p in world]
+            rows.append(f"| {scenario} | {source} | {seen['robot'].min():.2f}–{seen['robot'].max():.2f} | "
+                        f"{seen['team']:.2f} | {seen['exclusive'].mean():.2f} | "
+                        f"{tr.path_overlap(poses, plan.shape).mean():.2f} | {min(len(p) for p in poses)}–"
+                        f"{max(len(p) for p in poses)} | {min(length):.0f}–{max(length):.0f} |")
+    sight = tr.COVERAGE_RANGE_FRACTION * max(plan.shape)
+    return f"""## Bring your own building: generated paths on the real plan
+
+`cocol-dist floorplan --floorplan PLAN.png --scenario low|high --out DIR` (or `examples/mapping.py --floorplan
+PLAN.png` without `--trajectories`) plans one loop per robot on any 0/255 plan (`generate_trajectories`):
+`low` tours the whole building through viewpoints spread over it (each robot its own share plus a random
+{tr.LOW_VISIT_FRACTION:.0%} of the others'), `high` splits the free space into 7 connected parts of equal area and tours
+each robot's own part. Below, the paper's hand-placed paths and the generated ones on the paper's plan,
+measured the same way (`trajectories.coverage`: the free space within line of sight and {sight:.0f} px of
+a loop; `path_overlap`: the share of a loop's grid cells another loop also visits). The test
+`tests/data/test_trajectories.py` checks these properties on this plan (distinct loops, no pose in or
+near a wall, no wall between consecutive scans, team coverage ≥ 0.9, per-robot coverage and exclusivity by
+scenario).
+
+| scenario | paths | a robot sees (min–max) | the team sees | seen by that robot alone (mean) | overlap (mean) | scans per robot | length (px) |
+|---|---|---:|---:|---:|---:|---:|---:|
+{chr(10).join(rows)}
+
+Generated, low heterogeneity (each robot's share of the free space it sees, and how much of that no other
+robot sees):
+
+![generated paths, low heterogeneity](mapping/generated-low.png)
+
+Generated, high heterogeneity:
+
+![generated paths, high heterogeneity](mapping/generated-high.png)
+"""
+
+
 def _mean_range(values, fmt="{:.3f}"):
     if not values:
         return "–"
@@ -506,6 +563,7 @@ their graph at the start, §4.5). (4) The validation poses are drawn with a seed
 (5) The border covers all four sides fully (the paper's `[-bw:-1]` slice left the last row and column free).
 
 {chr(10).join(sections)}
+{paths_section(args)}
 ## Cost of one round (profile) and how it grows
 
 {_speed_section(args)}
