@@ -407,9 +407,7 @@ def suggested_consensus_step(compressor: comp.Compressor) -> float:
         return min(1.0, max(0.05, 2.0 * compressor.fraction))
     if isinstance(compressor, comp.Sign):
         return 0.5
-    if isinstance(compressor, comp.QSGD) and compressor.bits <= 4:
-        return 0.5
-    return 1.0
+    return 1.0  # QSGD too: error feedback already scales it by 1/(1 + ω)
 
 
 __all__ = ["DecentralizedOptimizer", "INNER_OPTIMIZERS", "HEADER_BYTES", "suggested_consensus_step"]
