@@ -405,8 +405,6 @@ def suggested_consensus_step(compressor: comp.Compressor) -> float:
     (measured on the least-squares and MNIST problems, docs/results/compression.md)."""
     if isinstance(compressor, (comp.TopK, comp.RandK)):
         return min(1.0, max(0.05, 2.0 * compressor.fraction))
-    if isinstance(compressor, comp.Sign):
-        return 0.5
     return 1.0  # QSGD too: error feedback already scales it by 1/(1 + ω)
 
 
