@@ -605,6 +605,9 @@ class Session:
                 raise SystemExit(f"error: {exc}") from None
         self.schedule = torch.optim.lr_scheduler.LambdaLR(self.opt, log_decay(opt_cfg["lr"], lr_final, args.rounds))
         self.cfg["optimizer"]["lr_final"] = lr_final
+        if not self.centralized:  # what the compression defaults resolved to, for the record
+            self.cfg["optimizer"].update(compression=self.opt.compression, error_feedback=self.opt.error_feedback,
+                                         consensus_step=self.opt.consensus_step)
 
     def _params(self):
         if self.robot.param_groups is None:
