@@ -4,7 +4,9 @@ only to the robots within radio range.
 
 What each robot sees, round by round:
 - Its path is interpolated from waypoints and one lidar scan (20 beams × 25 points, labels {0, 1})
-  is taken at every interpolated pose, once, at start-up.
+  is taken at every interpolated pose, once, at start-up, and cached on disk (--scan-cache, keyed by the
+  plan, the poses and the lidar settings), so later runs on the same plan and paths skip the lidar.
+- A --floorplan image gets the paper's border (--border; 30 px on its 2167 px plan, scaled).
 - Motion is tied to rounds: at round k the robot stands at pose p(k) = (W − 1 + k·s) mod M (s =
   --scans-per-round, M poses on its loop) and trains only on the latest W scans (--window), a sliding
   window along its path. Every algorithm therefore sees the same data at the same round, however many
@@ -15,6 +17,11 @@ What each robot sees, round by round:
   (a fraction of the map diagonal); every rank computes all robots' positions from the same files,
   so all ranks agree on it without talking (the message header's graph hash checks that they do).
   Rounds with a disconnected graph are allowed and counted in the log (`disconnected_rounds`).
+
+Speed: on a CPU a round is the robots' forward/backward passes (compute-bound: --sim-batching vmap is
+slower than the default loop at the paper's 12,500-point batches, docs/results/mapping.md); evaluation
+runs every model on the grid and the validation scans in one pass per chunk. `--device cuda` (with
+--backend sim, and --sim-batching vmap) runs the whole team on a GPU.
 
 Metrics per robot: ssim and mse of its predicted occupancy grid against the ground truth (the
 paper's metric.py: the map at every `stride`-th pixel, skimage SSIM with the ground truth's data
