@@ -20,7 +20,8 @@ What each robot sees, round by round:
 
 Speed: on a CPU a round is the robots' forward/backward passes (compute-bound: --sim-batching vmap is
 slower than the default loop at the paper's 12,500-point batches, docs/results/mapping.md); evaluation
-runs every model on the grid and the validation scans in one pass per chunk. `--device cuda` (with
+takes every robot's model through the grid and the validation scans chunk by chunk (batched over the
+robots with vmap under --sim-batching vmap). `--device cuda` (with
 --backend sim, and --sim-batching vmap) runs the whole team on a GPU.
 
 Metrics per robot: ssim and mse of its predicted occupancy grid against the ground truth (the
