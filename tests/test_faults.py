@@ -282,9 +282,11 @@ def test_ranks_on_different_channels_see_a_silent_neighbour():
     t0 = time.monotonic()
     errors = run_group(_two_optimizers_on_rank_1, 2, timeout=60, comm_timeout=2, expect_failure=True)
     assert time.monotonic() - t0 < 30
-    name, msg = errors[0]
-    assert name == "NeighborTimeout"
-    assert "rank 0, round 0: waiting for the hello of neighbour rank 1: it did not answer within 2 s" in msg
+    for rank, other in ((0, 1), (1, 0)):  # whoever gives up first closes its side: the other may see that
+        name, msg = errors[rank]
+        assert name == "NeighborTimeout", (name, msg)
+        assert re.match(rf"rank {rank}, round 0: waiting for the hello of neighbour rank {other}: it (did not answer "
+                        r"within 2 s|closed the connection)", msg), msg
 
 
 # -- the optimizer and round planner's remaining argument checks ---------------------------------------
