@@ -53,7 +53,8 @@ SLUG = {label: label.split(" ")[0] + ("-code" if "code" in label else "") for la
 PAPER = {"centralized": (0.89, 0.88, 0.012, 0.016, 0.94, 0.90), "dsgt": (4.60, 4.79, 0.295, 0.297, 0.10, 0.07),
          "kgt": (4.78, 5.28, 0.303, 0.298, 0.09, 0.07), "dinno": (2.79, 2.94, 0.125, 0.127, 0.66, 0.64),
          "cocol": (1.13, 1.36, 0.034, 0.040, 0.88, 0.85)}
-SSIM_THRESHOLDS = (0.1, 0.15, 0.2, 0.3, 0.5)
+# above the untrained map's SSIM (a near-constant prediction scores about 0.155 on this plan)
+SSIM_THRESHOLDS = (0.2, 0.3, 0.5, 0.7, 0.85)
 PAPER_SAVINGS = "54.4–77.8 %"
 PAPER_ROUNDS = 4000
 
@@ -410,6 +411,28 @@ def _speed_section(args) -> str:
              "Where one round's time goes (this checkout, measured in-process):", "",
              "| part | seconds |", "|---|---:|"]
     lines += [f"| {name} | {sec:.3f} |" for name, sec in s["components"].items()]
+    c = s["components"]
+    loop = c["forward+backward: one gradient of every robot (loop)"]
+    vmap = c["forward+backward: one gradient of every robot (vmap)"]
+    big = next(r for r in s["scaling"] if r["robots"] == 7 and r["batch"] == 12500)
+    per_point = [1e6 * r["loop"] / (r["robots"] * r["batch"]) for r in s["scaling"]]
+    lines += ["", f"What this shows. Setup falls from {b['setup_s']:.0f} s to {a['setup_s']:.0f} s: the lidar scans "
+              f"({c['lidar: every robot' + chr(39) + 's scans, computed']:.0f} s for the seven paths) are read from the "
+              f"cache in {c['lidar: every robot' + chr(39) + 's scans, read from the cache']:.2f} s. A training round "
+              f"is {a['gradients_per_round']:.0f} gradients of every robot, {a['gradients_per_round'] * loop:.1f} s of "
+              f"its {a['train_round_s']:.1f} s, and that compute is the same before and after (the two columns differ "
+              f"by {100 * abs(a['train_round_s'] / b['train_round_s'] - 1):.0f} %, the noise of the shared cores): on "
+              f"this CPU the FourierNets' matrix products and sine/ReLU passes over 12,500 × 256 activations are "
+              f"compute-bound, so batching the robots does not pay: vmap takes {vmap / loop:.1f} times as long as "
+              f"the loop at 7 robots × 12,500 points ({big['vmap'] / big['loop']:.1f} times in the scaling table) "
+              f"and evaluating with vmap {c['evaluation: every robot (vmap)'] / c['evaluation: every robot (loop)']:.1f} "
+              "times as long, which is why `loop` stays the default on a CPU (at 1,000-point batches the two are "
+              "on par). On a GPU, where one batched kernel replaces seven small ones, vmap is the documented setting "
+              "(not measured here: no GPU). The cost grows in proportion to robots × batch: the last column, "
+              f"microseconds per robot and point, stays between {min(per_point):.1f} and {max(per_point):.1f}. "
+              "Evaluating all seven robots (500 validation scans and the grid) costs "
+              f"about {a['evaluate_s'] / a['train_round_s']:.1f} training rounds, so evaluating every 100 rounds "
+              "instead of every 20 saves most of it; the SSIM itself is negligible."]
     lines += ["", "One gradient of every robot (forward and backward of the team's loss), seconds, against the "
               "batch size and the team size; `loop` runs the robots' FourierNets one after another, `vmap` batches "
               "them with torch.func.vmap (`--sim-batching vmap`):", "",
@@ -470,6 +493,7 @@ def write_markdown(args):
                   f"both reach: {', '.join(savings)}; the paper: {PAPER_SAVINGS}." if savings else
                   f"CoCoL and DiNNO reach no SSIM threshold in common in these runs, so there is no saving to set "
                   f"beside the paper's {PAPER_SAVINGS}.")
+        initial = [r.rows[0]["ssim_mean"] for _, _, r in runs if r.rows and r.rows[0]["round"] == 0]
         graph = graph_statistics(scenario, args.rounds)
         full = graph_statistics(scenario, PAPER_ROUNDS)
         rel = lambda p: os.path.relpath(p, args.out)  # noqa: E731
@@ -484,7 +508,8 @@ paper's Fig. 5):
 
 ![maps]({rel(maps_png)})
 
-Bandwidth to reach SSIM thresholds (seed means of the mean over robots; the paper's Fig. 7):
+Bandwidth to reach SSIM thresholds (seed means of the mean over robots; the paper's Fig. 7). The untrained
+maps score SSIM {min(initial):.3f}–{max(initial):.3f} at round 0, so the thresholds start above that:
 
 {thresholds}
 {versus}
