@@ -36,8 +36,8 @@ PROTOCOL_VERSION = 2
 # magic, version, flags, channel, kind, round, sender, reserved, graph_hash, payload bytes
 _HEADER = struct.Struct("<IHHIIqIIqQ")
 HEADER_BYTES = _HEADER.size  # 48
-# magic, version, dtype code, channel, sender, entries per vector, settings text
-_HELLO = struct.Struct("<IHHIIQ232s")
+# magic, version, dtype code, channel, sender, entries per vector, round, graph hash, settings text
+_HELLO = struct.Struct("<IHHIIQqq216s")
 HELLO_BYTES = _HELLO.size  # 256
 FLAG_NON_FINITE = 1
 ALGORITHM = "algorithm"  # traffic the learning algorithm needs
@@ -229,6 +229,13 @@ class ProcessGroupNetwork:
     def new_counter(self) -> ByteCounter:
         return ByteCounter()
 
+    def _in_order(self, works: Dict[int, object], what: str, round: int):
+        """Yield the peers of `works` once their receives have completed, in rank order. (gloo's
+        point-to-point works only complete inside wait(), so they cannot be polled in arrival order.)"""
+        for j, work in works.items():
+            self._wait(work, what, j, round)
+            yield j
+
     def _wait(self, work, what: str, peer: int, round: int) -> None:
         try:
             work.wait(timeout=datetime.timedelta(seconds=self.timeout))
@@ -242,25 +249,26 @@ class ProcessGroupNetwork:
                                   f"[{detail[:160]}]") from None
 
     # -- the hello ------------------------------------------------------------------------------------
-    def _hello(self, channel: int, codec: MessageCodec) -> torch.Tensor:
-        text = codec.settings.encode()[:_HELLO.size - 24]
-        raw = _HELLO.pack(HELLO_MAGIC, PROTOCOL_VERSION, _DTYPE_CODES[codec.dtype], channel, self.rank, codec.d, text)
+    def _hello(self, channel: int, codec: MessageCodec, plan: RoundPlan) -> torch.Tensor:
+        text = codec.settings.encode()[:216]
+        raw = _HELLO.pack(HELLO_MAGIC, PROTOCOL_VERSION, _DTYPE_CODES[codec.dtype], channel, self.rank, codec.d,
+                          plan.round, plan.graph_hash, text)
         return torch.frombuffer(bytearray(raw), dtype=torch.uint8)
 
-    def _greet(self, peers: Sequence[int], channel: int, codec: MessageCodec, counter: ByteCounter,
-               round: int) -> None:
+    def _greet(self, plan: RoundPlan, channel: int, codec: MessageCodec, counter: ByteCounter) -> None:
         """Swap settings with the peers met for the first time on this channel; stop on a difference."""
-        new = [j for j in peers if j not in self._greeted[channel]]
+        round = plan.round
+        new = [j for j in plan.neighbors if j not in self._greeted[channel]]
         if not new:
             return
-        hello = self._hello(channel, codec)
+        hello = self._hello(channel, codec, plan)
         bufs = {j: torch.empty(HELLO_BYTES, dtype=torch.uint8) for j in new}
         recvs = {j: dist.irecv(bufs[j], j, group=self.group, tag=tag(channel, 0)) for j in new}
         sends = [(j, dist.isend(hello, j, group=self.group, tag=tag(channel, 0))) for j in new]
         problems = []
-        for j in new:
-            self._wait(recvs[j], "waiting for the hello of", j, round)
-            magic, version, dtype_code, their_channel, sender, d, text = _HELLO.unpack(bytes(bufs[j].tolist()))
+        for j in self._in_order(recvs, "waiting for the hello of", round):
+            magic, version, dtype_code, their_channel, sender, d, their_round, their_hash, text = _HELLO.unpack(
+                bytes(bufs[j].tolist()))
             theirs = text.rstrip(b"\0").decode(errors="replace")
             me = f"rank {self.rank}"
             if magic != HELLO_MAGIC or version != PROTOCOL_VERSION:
@@ -269,6 +277,10 @@ class ProcessGroupNetwork:
             elif sender != j or their_channel != channel:
                 problems.append(f"{me}, round {round}: expected the channel-{channel} hello of rank {j}, got "
                                 f"channel {their_channel} from rank {sender}")
+            elif their_round == round and their_hash != plan.graph_hash:
+                problems.append(f"{me} and rank {j} disagree on the graph of round {round} (hash "
+                                f"{plan.graph_hash} vs {their_hash}): every rank must build the same topology "
+                                f"(same arguments and seed)")
             elif d != codec.d or _CODE_DTYPES.get(dtype_code) != codec.dtype:
                 dt = _CODE_DTYPES.get(dtype_code, f"dtype code {dtype_code}")
                 problems.append(f"{me}, round {round}: expects {codec.d} {codec.dtype} entries from rank {j}, "
@@ -279,11 +291,11 @@ class ProcessGroupNetwork:
                                 f"same algorithm, compression and error-feedback settings")
             else:
                 self._greeted[channel][j] = theirs
+            if problems:  # at once: a neighbour that never answers must not hide this
+                raise MessageMismatch(problems[0])
         for j, work in sends:
             self._wait(work, "sending the hello to", j, round)
         counter.record(HANDSHAKE, round, {j: HELLO_BYTES for j in new}, {j: HELLO_BYTES for j in new}, header=0)
-        if problems:
-            raise MessageMismatch(problems[0])
 
     def _register(self, channel: int, codec: MessageCodec) -> int:
         slot = kind_slot(codec.kind)
@@ -323,7 +335,7 @@ class ProcessGroupNetwork:
         codec = codec if codec is not None else plain_codec(vectors, self.rank)
         peers = plan.neighbors
         data_tag = self._register(channel, codec)
-        self._greet(peers, channel, codec, counter, plan.round)
+        self._greet(plan, channel, codec, counter)
         payloads, bad = codec.encode([v.reshape(1, -1) for v in vectors], plan.round)
         flags = FLAG_NON_FINITE | (bad << 8) if bad else 0
         resync = {j: codec.is_resync(self.rank, j) for j in peers}
@@ -338,8 +350,7 @@ class ProcessGroupNetwork:
         sends = [(j, dist.isend(resync_message if resync[j] else message, j, group=self.group, tag=data_tag))
                  for j in peers]
         received, problem = {}, None
-        for j in peers:
-            self._wait(recvs[j], "waiting for the message from", j, plan.round)
+        for j in self._in_order(recvs, "waiting for the message from", plan.round):
             h = unpack_header(buffers[j])
             self._check_header(h, j, channel, codec.kind, plan.round, plan.graph_hash,
                                codec.payload_bytes(resync[j]))

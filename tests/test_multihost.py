@@ -22,7 +22,7 @@ wire_bytes = importlib.util.module_from_spec(_spec)
 sys.modules[_spec.name] = wire_bytes  # dataclasses look their module up there
 _spec.loader.exec_module(wire_bytes)
 
-# 4 robots on ring(4) with the demo's default lr reach ~4.6e-3 after 100 rounds (2.5e-1 after 40).
+# 4 robots on ring(4) with the demo's default lr get well below 1e-2 of θ* within 100 rounds.
 ROUNDS = 100
 DIM = 10            # examples/quadratic.py --dim default
 DEGREE = 2          # ring(4)
@@ -58,5 +58,5 @@ def test_two_hosts_over_veth(hosts):
     last_round, distance, sent = int(rows[-1][0]), float(rows[-1][1]), int(rows[-1][2].replace(",", ""))
     assert last_round == ROUNDS, both
     assert distance < 1e-2, both
-    per_message = 2 * DIM * 8 + 64      # θ̂ and y in float64, plus the 64-byte header
+    per_message = 2 * DIM * 8 + 48      # θ̂ and y in float64, plus the 48-byte header
     assert sent == ROUNDS * DEGREE * per_message, both
