@@ -682,10 +682,11 @@ class Session:
                 return bool(runtime.broadcast_int(0))
             rows = [dict(zip(names, g[:len(names)].tolist())) for g in gathered]
             traffic = [tuple(int(x) for x in g[len(names):].tolist()) for g in gathered]
+        sent, raw = sum(t[0] for t in traffic), sum(t[3] if len(t) > 3 else t[0] for t in traffic)
         row = {"round": self.round, "steps": self.steps, "gradient_evaluations": self.gradients,
                "bytes": sum(t[0] for t in traffic), "payload_bytes": sum(t[1] for t in traffic),
                "monitor_bytes": sum(t[2] for t in traffic),
-               "uncompressed_bytes": sum(t[3] if len(t) > 3 else t[0] for t in traffic),
+               "uncompressed_bytes": raw, "compression_ratio": raw / sent if sent else 1.0,
                "wall_time": time.perf_counter() - self.start,
                "communication_seconds": 0.0 if self.centralized else opt.stats()["communication_seconds"],
                "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
