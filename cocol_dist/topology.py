@@ -22,7 +22,7 @@ import hashlib
 import math
 import numbers
 import operator
-from typing import Callable, Dict, Hashable, List, Optional
+from typing import Callable, Dict, Hashable, List, Optional, Protocol
 
 import networkx as nx
 import numpy as np
@@ -36,11 +36,14 @@ __all__ = [
     "random_geometric",
     "metropolis_weights",
     "metropolis_row",
+    "Schedule",
     "Static",
     "TimeVarying",
     "Resampled",
     "resampled",
     "random_geometric_schedule",
+    "UnreliableLinks",
+    "unreliable",
     "as_schedule",
     "graph_hash",
     "check_graph",
@@ -337,6 +340,18 @@ def metropolis_weights(graph: nx.Graph) -> np.ndarray:
 # schedules
 
 
+class Schedule(Protocol):
+    """What :func:`as_schedule` returns: ``schedule(round) -> graph`` plus a ``time_varying`` flag.
+
+    Any callable with a boolean ``time_varying`` attribute is a schedule; a static one (``False``) lets
+    callers compute per-graph quantities once.
+    """
+
+    time_varying: bool
+
+    def __call__(self, round: int) -> nx.Graph: ...
+
+
 class Static:
     """Schedule that returns the same graph every round."""
 
@@ -470,15 +485,16 @@ def unreliable(topology, p: float, seed: int = 0) -> UnreliableLinks:
     return UnreliableLinks(topology, p, seed)
 
 
-def as_schedule(topology) -> Callable[[int], nx.Graph]:
+def as_schedule(topology) -> Schedule:
     """Normalise a topology: graph -> :class:`Static`, callable -> time-varying.
 
-    Schedules from this module are returned unchanged; any other callable is
-    wrapped in :class:`TimeVarying`.
+    A schedule (any callable with a boolean ``time_varying`` attribute, such as
+    the classes of this module, static or not) is returned unchanged; any other
+    callable is wrapped in :class:`TimeVarying`.
     """
     if isinstance(topology, nx.Graph):
         return Static(topology)
-    if isinstance(topology, (Static, TimeVarying, Resampled, UnreliableLinks)):
+    if callable(topology) and isinstance(getattr(topology, "time_varying", None), bool):
         return topology
     if callable(topology):
         return TimeVarying(topology)

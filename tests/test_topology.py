@@ -24,6 +24,7 @@ from cocol_dist.topology import (
     random_geometric_schedule,
     resampled,
     ring,
+    unreliable,
 )
 
 
@@ -391,6 +392,31 @@ def test_as_schedule_callable():
     assert as_schedule(rg) is rg and as_schedule(rg).time_varying is True
     st = as_schedule(ring(4))
     assert as_schedule(st) is st  # idempotent
+
+
+def test_as_schedule_keeps_any_schedule_unchanged_static_or_not():
+    class Fixed:  # a static schedule defined outside this module
+        time_varying = False
+
+        def __call__(self, round):
+            return ring(4)
+
+    fixed = Fixed()
+    assert as_schedule(fixed) is fixed and as_schedule(fixed).time_varying is False
+    flaky = unreliable(ring(4), 0.5)
+    assert as_schedule(flaky) is flaky
+    # a callable whose time_varying is not a flag is not a schedule: it is wrapped
+    odd = lambda r: ring(3)  # noqa: E731
+    odd.time_varying = "no"
+    assert isinstance(as_schedule(odd), TimeVarying)
+
+
+def test_all_lists_the_public_schedules():
+    import cocol_dist.topology as topology
+
+    for name in ("UnreliableLinks", "unreliable", "Schedule", "Static", "Resampled", "as_schedule"):
+        assert name in topology.__all__
+    assert all(hasattr(topology, name) for name in topology.__all__)
 
 
 def test_as_schedule_rejects_other_types():
