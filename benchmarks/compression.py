@@ -105,34 +105,48 @@ def report(args, done):
                          f"{summarize(ratio)} | " + " | ".join(cells) + " |")
     failed = [(k, p) for k, p in args.failed.items()]
     if failed:
-        lines += ["", "Runs that stopped before their last round (diverged), not in the table:", ""]
+        lines += ["", "Runs without a result, not in the table (a run that stopped with an error diverged; one "
+                  "without was interrupted, or was still running when this page was written):", ""]
         for (alg, spec, seed), path in sorted(failed):
             last = open(path + ".txt").read().strip().splitlines()[-1:] if os.path.exists(path + ".txt") else []
-            lines.append(f"- {alg} {spec} seed {seed}: {last[0] if last else 'no output'}")
-    lines += ["", "## Against the targets", ""]
+            state = "stopped" if last and "error" in last[0].lower() else "unfinished"
+            lines.append(f"- {alg} {spec} seed {seed}, {state}: {last[0] if last else 'no output'}")
+    lines += ["", "## Against the targets", "",
+              "Targets (the compression issue): the best CoCoL setting reaches 93 % with at most 1/16 of "
+              "uncompressed CoCoL's bytes and loses at most 0.5 points of final accuracy; DiNNO compressed at "
+              "least 7× with the same loss. Accuracy loss = mean over the seeds both settings finished of "
+              "(uncompressed − compressed) final mean accuracy; bytes = mean MB to 93 % over the seeds that "
+              "reach it. The paper's own threshold is 95 % on the full 60k MNIST (Table I); on the 10k set "
+              "used here 95 % is near the ceiling of a 600-round budget, hence 90 and 93 % beside it.", ""]
+    finals = {(a, s, seed): load(p)[-1]["accuracy_mean"] for (a, s, seed), p in done.items()}
     for alg, base in (("cocol", "none"), ("dinno", "none")):
         ref = table.get((alg, base, "final"))
         if not ref:
             continue
-        ref_final = sum(ref) / len(ref)
         ref93 = table.get((alg, base, 0.93)) or []
         for spec in args.compressors:
             final = table.get((alg, spec, "final"))
             mb93 = table.get((alg, spec, 0.93)) or []
             if not final or spec == base:
                 continue
-            loss = 100 * (ref_final - sum(final) / len(final))
+            pairs = [(finals[(alg, base, sd)], finals[(alg, spec, sd)]) for sd in args.seeds
+                     if (alg, base, sd) in finals and (alg, spec, sd) in finals]
+            loss = 100 * sum(b - c for b, c in pairs) / len(pairs)
+            ratio = [load(p)[-1]["uncompressed_bytes"] / load(p)[-1]["bytes"] for (a, s, _), p in done.items()
+                     if a == alg and s == spec]
             frac = (sum(mb93) / len(mb93)) / (sum(ref93) / len(ref93)) if mb93 and ref93 else None
-            lines.append(f"- {alg} {spec}: final accuracy {loss:+.2f} points below {base} (negative: above); "
+            lines.append(f"- {alg} {spec} ({sum(ratio) / len(ratio):.1f}× fewer bytes a message, {len(pairs)} "
+                         f"paired seeds): final accuracy {loss:+.2f} points below {base} (negative: above); "
                          + (f"bytes to 93 %: {frac:.3f} of {base}'s (1/{1 / frac:.1f})" if frac else
                             "does not reach 93 % within the budget in any seed" if not mb93 else
                             f"{base} does not reach 93 %"))
     plot = plot_curves(args, done)
     if plot:
         lines += ["", f"![accuracy against MB]({os.path.relpath(plot, os.path.dirname(args.page))})"]
-    lines += ["", "Commands of the individual runs:", "", "```"]
+    lines += ["", "Commands of the individual runs (from the checkout; `python` then these):", "", "```"]
+    rel = argparse.Namespace(**{**vars(args), "data_dir": args.data_dir and os.path.relpath(args.data_dir, ROOT)})
     for (alg, spec, seed), path in sorted(done.items()):
-        lines.append(shlex.join(command(alg, spec, seed, args, os.path.relpath(path, ROOT))[1:]))
+        lines.append(shlex.join(command(alg, spec, seed, rel, os.path.relpath(path, ROOT))[1:]))
     lines += ["```", ""]
     with open(args.page, "w") as f:
         f.write("\n".join(lines))
