@@ -12,7 +12,7 @@ from typing import List, Optional, Sequence
 
 import torch
 
-from .codec import MessageCodec, NonFiniteMessage, mix_row, neighbor_sum_row
+from .codec import MessageCodec, NonFiniteMessage, OnDevice, mix_row, neighbor_sum_row
 from .network import ALGORITHM, MONITOR, ByteCounter, HEADER_BYTES
 from .rounds import TeamPlan
 
@@ -85,14 +85,14 @@ class CompressedTeamInbox:
 
 
 class SimNetwork:
-    """All robots of the team live in this process (`local_robots` = N); vectors are stacked (N, d)."""
+    """All robots of the team live in this process (`world_size` = N); vectors are stacked (N, d)."""
 
     stacked = True
 
     def __init__(self, robots: int):
         if robots < 1:
             raise ValueError(f"the simulated network needs at least one robot, got {robots}")
-        self.rank, self.world_size, self.local_robots = 0, robots, robots
+        self.rank, self.world_size = 0, robots
 
     def new_counter(self) -> TeamCounter:
         return TeamCounter(self.world_size)
@@ -130,7 +130,7 @@ class SimNetwork:
             public = None
         own = [v.detach().cpu() for v in flat]
         inbox = CompressedTeamInbox(plan, own, heard, public, codec.gamma)
-        return _StackedOnDevice(inbox, vectors)
+        return OnDevice(inbox, vectors)
 
     def gather(self, vector: torch.Tensor, counter: TeamCounter, round: int = -1, dst: int = 0,
                purpose: str = MONITOR, channel: int = 0) -> List[torch.Tensor]:
@@ -141,17 +141,3 @@ class SimNetwork:
                 c.record(purpose, round, {dst: nbytes}, {})
         counter.robots[dst].record(purpose, round, {}, {j: nbytes for j in range(self.world_size) if j != dst})
         return [row.clone() for row in vector]
-
-
-class _StackedOnDevice:
-    def __init__(self, inbox: CompressedTeamInbox, like: Sequence[torch.Tensor]):
-        self.inbox, self.like, self.plan = inbox, like, inbox.plan
-
-    def _home(self, values):
-        return [v.to(x.device).view(x.shape) for v, x in zip(values, self.like)]
-
-    def mix(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.mix())
-
-    def neighbor_sum(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.neighbor_sum())

@@ -130,6 +130,14 @@ def test_stacked_model_and_sim_network_check_their_arguments():
         cd.SimNetwork(0)
 
 
+def test_both_backends_describe_the_team_by_rank_world_size_and_stacked_only():
+    net = cd.SimNetwork(3)
+    assert (net.rank, net.world_size, net.stacked) == (0, 3, True)
+    assert cd.ProcessGroupNetwork.stacked is False
+    # `local_robots` duplicated world_size (sim) or 1 (gloo) and was never read
+    assert not hasattr(net, "local_robots") and not hasattr(cd.ProcessGroupNetwork, "local_robots")
+
+
 def test_a_simulated_teams_checkpoint_does_not_load_into_one_gloo_robot():
     def worker(rank, n):
         team = cd.DecentralizedOptimizer([torch.nn.Parameter(torch.zeros(n, 3))], topology=cd.topology.ring(n),
