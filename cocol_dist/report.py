@@ -58,6 +58,7 @@ BANDS = ("auto", "seeds", "robots")
 # Config keys that do not make two runs different experiments: the seed itself, bookkeeping flags (those a run
 # may change on resume), and descriptions that follow from the seed (random graph, data shards) or the machine.
 SEED_KEY = "seed"
+CENTRALIZED = "centralized"  # config["algorithm"] of a centralized run (cocol_dist.runner.CENTRALIZED)
 _NOT_DISTINGUISHING = frozenset({SEED_KEY, "label", "out", "resume", "no_progress", "eval_every", "stop_at",
                                  "checkpoint_every", "timeout", "data_dir", "download", "no_download", "graph",
                                  "data", "versions"})
@@ -102,8 +103,9 @@ class Run:
 
     @property
     def centralized(self) -> bool:
-        """No algorithm traffic logged at all (bytes 0, or absent, in every row)."""
-        return all(not _num(row.get("bytes", 0)) for row in self.rows)
+        """One model trained on the pooled data: the run's config.json records ``algorithm`` "centralized".
+        (A decentralized run that logged no bytes, e.g. one robot alone or no rows yet, is not one.)"""
+        return self.config.get("algorithm") == CENTRALIZED
 
 
 def _num(v) -> float:
@@ -393,8 +395,8 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
     its band over robots, labels made unique by directory name. The title says which band is drawn.
 
     x is "round", "bytes" (shown in MB = bytes / 1e6, the cumulative traffic of all robots),
-    "gradient_evaluations", "steps" or "env_steps". On the bytes plot a centralized run or group (bytes 0
-    throughout) is a horizontal dashed reference line at its final mean. log_x=None: a log x axis for bytes
+    "gradient_evaluations", "steps" or "env_steps". On the bytes plot a centralized run or group (config
+    algorithm "centralized", bytes 0 throughout) is a horizontal dashed reference line at its final mean. log_x=None: a log x axis for bytes
     when the positive values span at least two decades, linear otherwise; on a log axis rows with x <= 0 are
     left out. Each line keeps its colour (its position among the runs, or among the groups) across plots.
     Returns the path of the PNG written.

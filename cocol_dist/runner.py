@@ -235,11 +235,10 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     return p
 
 
-_OPTIMIZER_FLAGS = {"lr": "lr", "lr_final": "lr_final", "local_steps": "local_steps", "mu": "mu", "rho": "rho",
-                    "rho_scaling": "rho_scaling", "outer_lr": "outer_lr", "inner": "inner",
-                    "tracking_gradient": "tracking_gradient", "compression": "compression",
-                    "error_feedback": "error_feedback", "consensus_step": "consensus_step"}
 _COMPRESSION_FLAGS = ("compression", "error_feedback", "consensus_step")  # every decentralized algorithm
+# the flags of the optimizer and compression groups; each is the optimizer's keyword of the same name
+_OPTIMIZER_FLAGS = ("lr", "lr_final", "local_steps", "mu", "rho", "rho_scaling", "outer_lr", "inner",
+                    "tracking_gradient") + _COMPRESSION_FLAGS
 
 
 def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
@@ -247,8 +246,8 @@ def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
     algorithm does not take (one clear line instead of a silently ignored value)."""
     algorithm = args.algorithm
     cfg = dict(task.algorithm_defaults(algorithm))
-    for flag, key in _OPTIMIZER_FLAGS.items():
-        value = getattr(args, flag)
+    for key in _OPTIMIZER_FLAGS:
+        value = getattr(args, key)
         if value is None:
             continue
         cls = ALGORITHMS.get(algorithm)
@@ -256,7 +255,7 @@ def optimizer_config(task: Task, args: argparse.Namespace) -> dict:
             key == "inner" and cls is not None and cls.default_inner) or (
             cls is not None and (key in cls.hyperparameters or key in cls.options or key in _COMPRESSION_FLAGS))
         if not takes:
-            raise SystemExit(f"error: --{flag.replace('_', '-')} does not apply to --algorithm {algorithm}")
+            raise SystemExit(f"error: --{key.replace('_', '-')} does not apply to --algorithm {algorithm}")
         cfg[key] = value
     return cfg
 

@@ -68,6 +68,13 @@ def test_load_run(runs):
         assert rep.load_run(runs[0] / "log.jsonl").path == runs[0]
 
 
+def test_centralized_is_read_from_the_config_not_guessed_from_the_bytes(tmp_path):
+    quiet = [row(0, 0, 0.5), row(10, 0, 0.9)]  # no algorithm traffic logged
+    lone = rep.load_run(write_run(tmp_path / "lone", {"algorithm": "cocol", "robots": 1}, quiet))
+    central = rep.load_run(write_run(tmp_path / "central", {"algorithm": "centralized", "robots": 1}, quiet))
+    assert not lone.centralized and central.centralized
+
+
 def test_load_errors(tmp_path, runs):
     with pytest.raises(rep.ReportError, match="does not exist"):
         rep.load_run(tmp_path / "nope")

@@ -62,6 +62,20 @@ def test_help_states_each_default_once_and_never_none():
     assert "(default: 2000)" in text and "(default: 120.0)" in text  # real defaults are still shown
 
 
+def test_every_optimizer_and_compression_flag_reaches_the_optimizer_under_its_own_name():
+    parser = runner.build_parser(MNISTTask())
+    groups = [g for g in parser._action_groups if g.title.startswith(("optimizer", "compression"))]
+    assert len(groups) == 2
+    assert runner._OPTIMIZER_FLAGS == tuple(a.dest for g in groups for a in g._group_actions)
+    args = parser.parse_args(["--algorithm", "cocol", "--mu", "0.25", "--compression", "qsgd:8",
+                              "--consensus-step", "0.5", "--tracking-gradient", "fresh"])
+    cfg = runner.optimizer_config(MNISTTask(), args)
+    assert (cfg["mu"], cfg["compression"], cfg["consensus_step"], cfg["tracking_gradient"]) == (
+        0.25, "qsgd:8", 0.5, "fresh")
+    with pytest.raises(SystemExit, match="--rho-scaling does not apply to --algorithm cocol"):
+        runner.optimizer_config(MNISTTask(), parser.parse_args(["--rho-scaling", "2"]))
+
+
 def test_every_float_flag_refuses_nan_and_inf_by_name():
     parser = runner.build_parser(MNISTTask())
     floats = [a for a in parser._actions if a.type is float]
