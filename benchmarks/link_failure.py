@@ -73,7 +73,8 @@ Produced by `python benchmarks/link_failure.py --p {' '.join(f'{p:g}' for p in a
 network. Each edge fails independently with probability p in every round (`--link-failure p`); a failed
 link carries nothing, so bytes fall with p; rounds may be disconnected.
 
-| algorithm | p | mean accuracy, round {half} | mean accuracy, round {args.rounds} | min accuracy | consensus error | GB (all robots) |
+| algorithm | p | mean accuracy, round {half} | mean accuracy, round {args.rounds} | min accuracy \
+| consensus error | GB (all robots) |
 |---|---:|---:|---:|---:|---:|---:|
 {chr(10).join(lines)}
 

@@ -112,8 +112,8 @@ def main():
     text = f"""# Runtime: N robots as processes, simulated, or looped
 
 Produced by `python benchmarks/runtime.py --robots {' '.join(map(str, args.robots))} --rounds {args.rounds}`
-on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}. Every mode gets the whole machine:
-one torch thread per gloo process, {psutil.cpu_count()} threads for the single-process modes.
+on {psutil.cpu_count()} CPU cores ({platform.machine()}), {time.strftime('%Y-%m-%d')}. Every mode gets the whole \
+machine: one torch thread per gloo process, {psutil.cpu_count()} threads for the single-process modes.
 
 Work per round and robot: CoCoL with T = 2 local Adam steps and a fresh tracking gradient (3 minibatch
 gradients of 64 MNIST images, the paper code's count), ring graph, 2 float32 vectors of 28,440 entries to

@@ -197,7 +197,7 @@ def quadratic_counted(rounds: int, dim: int) -> dict:
 
 
 def _rank0_bytes(output: str) -> Optional[int]:
-    lines = [l for l in output.splitlines() if "bytes sent by rank 0" in l]
+    lines = [line for line in output.splitlines() if "bytes sent by rank 0" in line]
     return int(lines[-1].rsplit("=", 1)[1].replace(",", "")) if lines else None
 
 
@@ -207,7 +207,7 @@ def _mnist_counted(out_dir: str) -> dict:
     algorithm bytes. Monitoring: ranks 1, 2, 3 each send the same gathers to rank 0; those of 2 and 3
     cross. A row's monitor_bytes predate that evaluation's own gathers, so the per-evaluation amount is
     taken from row 1 (one evaluation, three senders) and multiplied by the number of evaluations."""
-    rows = [json.loads(l) for l in open(os.path.join(out_dir, "log.jsonl"), encoding="utf-8") if l.strip()]
+    rows = [json.loads(line) for line in open(os.path.join(out_dir, "log.jsonl"), encoding="utf-8") if line.strip()]
     last = rows[-1]
     per_eval_per_sender = rows[1]["monitor_bytes"] / 3
     return {"algo": last["bytes"] // 2 + 4 * HELLO_BYTES,  # + one hello per crossing directed edge
@@ -319,7 +319,8 @@ def _report(rows: List[dict], args, argv) -> str:
                   f"{cnt_pr:,.0f} counted bytes (4 crossing messages of {cnt_pr / 4:,.0f} B): ratio "
                   f"{wire_pr / cnt_pr:.2f}, i.e. {(wire_pr - cnt_pr) / 4:,.0f} bytes of framing per message "
                   f"({pk_pr / 4:.1f} packets per message; {FRAMING_BEFORE} bytes with the two sends per message "
-                  f"of protocol 1: {((wire_pr - cnt_pr) / 4) / FRAMING_BEFORE:.2f}×). Of those, {GLOO_PREAMBLES_PER_MESSAGE * 48} bytes "
+                  f"of protocol 1: {((wire_pr - cnt_pr) / 4) / FRAMING_BEFORE:.2f}×). Of those, "
+                  f"{GLOO_PREAMBLES_PER_MESSAGE * 48} bytes "
                   f"are gloo preambles ({GLOO_PREAMBLES_PER_MESSAGE} × 48 B, see below) and the remaining "
                   f"{(wire_pr - cnt_pr) / 4 - GLOO_PREAMBLES_PER_MESSAGE * 48:,.0f} bytes are "
                   f"{((wire_pr - cnt_pr) / 4 - GLOO_PREAMBLES_PER_MESSAGE * 48) / (pk_pr / 4):.1f} bytes per "

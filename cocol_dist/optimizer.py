@@ -378,8 +378,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                     "numel": self.numel, "stacked": self.stacked}
         for key, mine in expected.items():
             if extra.get(key, False) != mine:
-                raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra.get(key)!r}, this optimizer "
-                                 f"has {key}={mine!r}")
+                raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra.get(key)!r}, this "
+                                 f"optimizer has {key}={mine!r}")
         super().load_state_dict(state_dict)
         for k in ("round", "local_step", "steps", "gradient_evaluations"):
             setattr(self, k, extra[k])

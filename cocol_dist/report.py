@@ -396,10 +396,10 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
 
     x is "round", "bytes" (shown in MB = bytes / 1e6, the cumulative traffic of all robots),
     "gradient_evaluations", "steps" or "env_steps". On the bytes plot a centralized run or group (config
-    algorithm "centralized", bytes 0 throughout) is a horizontal dashed reference line at its final mean. log_x=None: a log x axis for bytes
-    when the positive values span at least two decades, linear otherwise; on a log axis rows with x <= 0 are
-    left out. Each line keeps its colour (its position among the runs, or among the groups) across plots.
-    Returns the path of the PNG written.
+    algorithm "centralized", bytes 0 throughout) is a horizontal dashed reference line at its final mean.
+    log_x=None: a log x axis for bytes when the positive values span at least two decades, linear otherwise;
+    on a log axis rows with x <= 0 are left out. Each line keeps its colour (its position among the runs, or
+    among the groups) across plots. Returns the path of the PNG written.
     """
     _check_x(x)
     _check_band(band)

@@ -332,7 +332,7 @@ def check_flags(task: Task, args: argparse.Namespace) -> List[str]:
         raise SystemExit(f"error: {log} already holds a run; choose another --out or pass --resume")
     if n == 1 and not centralized:
         start = (f"torchrun --nproc_per_node N examples/{task.name}.py" if args.backend == "gloo"
-                 else f"--backend sim --robots N")
+                 else "--backend sim --robots N")
         warnings.insert(0, f"warning: a team of ONE robot: {args.algorithm} has no neighbour, sends 0 bytes and "
                            f"trains a single model alone. For a team, start N robots ({start}); for the "
                            f"pooled-data reference, pass --algorithm centralized")

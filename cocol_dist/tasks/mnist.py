@@ -225,8 +225,8 @@ class MNISTTask(Task):
                 y = val_labels[i:i + chunk].expand(n, -1)
                 nll += F.nll_loss(out.flatten(0, 1), y.flatten(), reduction="none").view(y.shape).sum(1).double()
                 correct += (out.argmax(2) == y).sum(1)
-            return [{"accuracy": float(c) / len(val_labels), "loss": float(l) / len(val_labels)}
-                    for c, l in zip(correct, nll)]
+            return [{"accuracy": float(c) / len(val_labels), "loss": float(s) / len(val_labels)}
+                    for c, s in zip(correct, nll)]
 
         describe.update(train_images_per_robot=[int(len(b.labels)) for b, _ in robots],
                         classes_per_robot=[c for _, c in robots])
