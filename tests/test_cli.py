@@ -62,7 +62,7 @@ def test_algorithms_verbose_explains_hyperparameters():
 
 
 def field(output, name):
-    line, = [l for l in output.splitlines() if l.strip().startswith(name)]
+    line, = [text for text in output.splitlines() if text.strip().startswith(name)]
     return line.strip()[len(name):].strip()
 
 
@@ -219,14 +219,15 @@ def test_report_names_what_is_wrong_with_a_run_directory(tmp_path):
          f"Error: {tmp_path / 'list' / 'config.json'}: expected a JSON object, got list"),
         ([_run_dir(tmp_path / "cut", ['{"round": 0, "loss_me'])],
          f"Error: {tmp_path / 'cut' / 'log.jsonl'} has no complete evaluations"),
-        ([_run_dir(tmp_path / "nan", [dict(good, loss_mean=float("nan"))])], "Error: metric 'loss' has no finite values"),
+        ([_run_dir(tmp_path / "nan", [dict(good, loss_mean=float("nan"))])],
+         "Error: metric 'loss' has no finite values"),
         ([_run_dir(tmp_path / "bare", [{"round": 0, "bytes": 0}])],
          f"Error: {tmp_path / 'bare' / 'log.jsonl'} logs no metrics (no keys ending in _mean)"),
     ]
     for run_dirs, expected in cases:
         result = invoke("report", *run_dirs, "--out", str(tmp_path / "out"))
         assert result.exit_code == 1, result.output
-        lines = [l for l in result.output.splitlines() if not l.startswith("Warning: ")]
+        lines = [line for line in result.output.splitlines() if not line.startswith("Warning: ")]
         assert lines == [expected], result.output
 
 
@@ -271,7 +272,7 @@ def _torchrun_mnist(tmp_path, n, flags):
 
 def _worker_lines(output):
     """Lines the robots printed (torchrun --tee prefixes them with [default<rank>]:)."""
-    return [l for l in output.splitlines() if re.match(r"\[default\d+\]:", l)]
+    return [line for line in output.splitlines() if re.match(r"\[default\d+\]:", line)]
 
 
 @pytest.mark.parametrize("case", ["flag", "data"])
@@ -288,7 +289,7 @@ def test_bad_input_under_torchrun_is_one_line_from_rank_0_and_exit_code_2(tmp_pa
                                                                        "truncated gzip data"
     proc = _torchrun_mnist(tmp_path, 2, flags)
     lines = _worker_lines(proc.stdout + proc.stderr)
-    assert [l.split(":", 1)[0] for l in lines] == ["[default0]"], lines  # one line, from rank 0 only
+    assert [line.split(":", 1)[0] for line in lines] == ["[default0]"], lines  # one line, from rank 0 only
     assert lines[0].startswith("[default0]:error: ") and text in lines[0], lines
     assert "Traceback" not in "".join(lines)
     exit_codes = re.findall(r"exitcode\s*:\s*(-?\d+)", proc.stderr)  # torchrun's summary of its workers

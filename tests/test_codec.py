@@ -173,8 +173,11 @@ def _big(rank, n):
 
 def test_bad_settings_are_refused_at_construction():
     theta = torch.nn.Parameter(torch.zeros(2, 3))
-    make = lambda **kw: cd.DecentralizedOptimizer([theta], algorithm="cocol", topology=cd.topology.ring(2), lr=0.1,
-                                                  network=cd.SimNetwork(2), **kw)
+
+    def make(**kw):
+        return cd.DecentralizedOptimizer([theta], algorithm="cocol", topology=cd.topology.ring(2), lr=0.1,
+                                         network=cd.SimNetwork(2), **kw)
+
     with pytest.raises(ValueError, match="unknown compressor 'zip'"):
         make(compression="zip")
     with pytest.raises(ValueError, match=r"consensus_step must be in \(0, 1\]"):

@@ -27,7 +27,8 @@ def mnist_dir(tmp_path_factory):
 
 
 def rows(out):
-    return [{k: v for k, v in json.loads(line).items() if k not in VOLATILE} for line in open(os.path.join(out, "log.jsonl"))]
+    return [{k: v for k, v in json.loads(line).items() if k not in VOLATILE}
+            for line in open(os.path.join(out, "log.jsonl"))]
 
 
 def models(out, n):
@@ -301,12 +302,17 @@ def test_local_steps_must_agree_across_param_groups():
 def test_custom_mixing_weights_of_the_wrong_shape_or_a_bad_row_are_refused():
     from cocol_dist.rounds import RoundPlanner
     ring = cd.topology.ring(4)
-    negative = lambda g: np.array([[1.2, -0.1, 0, -0.1], [-0.1, 1.2, -0.1, 0], [0, -0.1, 1.2, -0.1],
-                                   [-0.1, 0, -0.1, 1.2]])
+
+    def negative(g):
+        return np.array([[1.2, -0.1, 0, -0.1], [-0.1, 1.2, -0.1, 0], [0, -0.1, 1.2, -0.1], [-0.1, 0, -0.1, 1.2]])
+
     with pytest.raises(cd.TopologyError, match=r"round 0: mixing weight row 0 must be non-negative and sum to 1, "
                                                r"sums to 1"):
         RoundPlanner(ring, 4, 0, weights=negative).plan(0)
-    halves = lambda g: np.full((4, 4), 0.5) * nx_adjacency_with_self(g)
+
+    def halves(g):
+        return np.full((4, 4), 0.5) * nx_adjacency_with_self(g)
+
     with pytest.raises(cd.TopologyError, match=r"round 0: mixing weight row 2 must be non-negative and sum to 1, "
                                                r"sums to 1.5"):
         RoundPlanner(ring, 4, 2, weights=halves).plan(0)

@@ -52,7 +52,9 @@ def _exchange_once(rank, n, graph_for_rank, numel_for_rank, round_for_rank, sile
 
 
 def test_graph_disagreement_names_both_ranks():
-    graph = lambda r, n: cd.topology.ring(n) if r == 0 else cd.topology.complete(n)
+    def graph(r, n):
+        return cd.topology.ring(n) if r == 0 else cd.topology.complete(n)
+
     errors = run_group(_exchange_once, 4, graph, lambda r: 5, lambda r: 0, comm_timeout=3, expect_failure=True)
     name, msg = errors[1]
     assert name == "MessageMismatch"

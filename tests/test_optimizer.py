@@ -94,7 +94,9 @@ def test_param_groups_keep_their_own_learning_rates_in_one_flat_buffer():
 
 
 def _errors(rank, n):
-    p = lambda: [torch.nn.Parameter(torch.zeros(3))]
+    def p():
+        return [torch.nn.Parameter(torch.zeros(3))]
+
     ring = cd.topology.ring(n)
     cases = {
         "unknown algorithm": lambda: cd.DecentralizedOptimizer(p(), algorithm="adamw", topology=ring),
@@ -239,7 +241,10 @@ def test_a_scheduler_keeps_driving_the_steps_after_load_state_dict():
 
 def _more_errors(rank, n):
     ring = cd.topology.ring(n)
-    p = lambda: [torch.nn.Parameter(torch.zeros(3))]
+
+    def p():
+        return [torch.nn.Parameter(torch.zeros(3))]
+
     cases = {
         "rho": lambda: cd.DecentralizedOptimizer(p(), algorithm="dinno", topology=ring, rho=0.0),
         "rho_scaling": lambda: cd.DecentralizedOptimizer(p(), algorithm="dinno", topology=ring, rho_scaling=-1.0),

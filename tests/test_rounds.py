@@ -24,7 +24,10 @@ def test_time_varying_plan_follows_the_schedule_and_may_be_disconnected():
 
 def test_custom_weights_must_be_doubly_stochastic_and_respect_the_graph():
     ring = cd.topology.ring(4)
-    rows_only = lambda g: np.array([[0.5, 0.5, 0, 0], [0.1, 0.8, 0.1, 0], [0, 0.5, 0.5, 0], [0.5, 0, 0, 0.5]])
+
+    def rows_only(g):
+        return np.array([[0.5, 0.5, 0, 0], [0.1, 0.8, 0.1, 0], [0, 0.5, 0.5, 0], [0.5, 0, 0, 0.5]])
+
     with pytest.raises(cd.TopologyError, match="doubly stochastic"):
         RoundPlanner(ring, 4, 0, weights=rows_only).plan(0)
     with pytest.raises(cd.TopologyError, match="nonzero for non-neighbours"):

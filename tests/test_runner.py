@@ -1,9 +1,14 @@
 """Pieces of the shared runner that need no processes."""
 
+import json
+import os
+
 import pytest
 import torch
 
-from cocol_dist import runner
+from cocol_dist import runner, runtime
+from cocol_dist.tasks.mnist import MNISTTask
+from synthetic import write_mnist_test_set
 
 
 def test_log_decay_matches_the_paper_codes_logspace_schedule():
@@ -26,13 +31,6 @@ def test_summarize_keeps_per_robot_values_and_their_range():
 
 
 # -- first-run papercuts: flags, one-line errors, the final line -------------------------------------
-
-import json
-import os
-
-from cocol_dist import runtime
-from cocol_dist.tasks.mnist import MNISTTask
-from synthetic import write_mnist_test_set
 
 
 @pytest.fixture(scope="module")

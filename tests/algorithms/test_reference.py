@@ -29,7 +29,10 @@ def nx_adjacency(graph):
 
 def reference(alg, problem, kind, opts):
     X = torch.zeros(N, problem.dim, dtype=torch.float64)
-    G = lambda X: gradients(problem, X)
+
+    def G(X):
+        return gradients(problem, X)
+
     out = []
     if alg == "cocol":
         T, mu = opts["local_steps"], opts["mu"]

@@ -433,7 +433,7 @@ def test_a_damaged_file_in_the_download_cache_may_be_deleted_and_fetched_again(t
     msg = str(ei.value)
     assert f"delete {bad} and run again online: it is downloaded afresh (checksum verified)" in msg
     assert "offline, pass --data-dir DIR holding intact copies" in msg
-    assert f"delete the cache dir" not in msg and f"delete {cache};" not in msg  # the file, not the folder
+    assert "delete the cache dir" not in msg and f"delete {cache};" not in msg  # the file, not the folder
 
 
 def test_mnist_images_of_the_wrong_shape_are_named_with_the_file(tmp_path):
