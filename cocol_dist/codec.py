@@ -243,4 +243,21 @@ def neighbor_sum_row(rank: int, neighbors: Sequence[int], own: torch.Tensor, rec
     return n * own + gamma * (acc - n * public)
 
 
-__all__ = ["MessageCodec", "NonFiniteMessage", "mix_row", "neighbor_sum_row", "stream_seed", "aligned"]
+class OnDevice:
+    """An inbox (gloo's or a simulated team's) whose results go back to the device and shape of the
+    vectors that were sent: messages are encoded and mixed on the CPU."""
+
+    def __init__(self, inbox, like: Sequence[torch.Tensor]):
+        self.inbox, self.like, self.plan = inbox, like, inbox.plan
+
+    def _home(self, values: Sequence[torch.Tensor]) -> List[torch.Tensor]:
+        return [v.to(x.device).view(x.shape) for v, x in zip(values, self.like)]
+
+    def mix(self) -> List[torch.Tensor]:
+        return self._home(self.inbox.mix())
+
+    def neighbor_sum(self) -> List[torch.Tensor]:
+        return self._home(self.inbox.neighbor_sum())
+
+
+__all__ = ["MessageCodec", "OnDevice", "NonFiniteMessage", "mix_row", "neighbor_sum_row", "stream_seed", "aligned"]

@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 
 from . import runtime
-from .codec import MessageCodec, NonFiniteMessage, mix_row, neighbor_sum_row
+from .codec import MessageCodec, NonFiniteMessage, OnDevice, mix_row, neighbor_sum_row
 from .compression import Identity
 
 HEADER_MAGIC = 0xC0C02
@@ -380,7 +380,7 @@ class ProcessGroupNetwork:
         own = [v.reshape(-1).detach().cpu() for v in vectors]
         public = None if codec.public is None else [p[0] for p in codec.public]
         inbox = Inbox(plan=plan, own=own, received=received, public=public, gamma=codec.gamma)
-        return _OnDevice(inbox, vectors)
+        return OnDevice(inbox, vectors)
 
     def gather(self, vector: torch.Tensor, counter: ByteCounter, round: int = -1, dst: int = 0,
                purpose: str = MONITOR, channel: int = 1_000_000) -> List[torch.Tensor] | None:
@@ -407,20 +407,3 @@ class ProcessGroupNetwork:
             out[j] = buf[HEADER_BYTES:].view(dtype).clone().to(home)
         counter.record(purpose, round, {}, {j: nbytes for j in range(self.world_size) if j != dst})
         return out
-
-
-class _OnDevice:
-    """An Inbox whose results go back to the device (and shape) of the vectors sent."""
-
-    def __init__(self, inbox: Inbox, like: Sequence[torch.Tensor]):
-        self.inbox, self.like = inbox, like
-        self.plan = inbox.plan
-
-    def _home(self, values):
-        return [v.to(x.device).view(x.shape) for v, x in zip(values, self.like)]
-
-    def mix(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.mix())
-
-    def neighbor_sum(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.neighbor_sum())

@@ -12,7 +12,7 @@ from typing import List, Optional, Sequence
 
 import torch
 
-from .codec import MessageCodec, NonFiniteMessage, mix_row, neighbor_sum_row
+from .codec import MessageCodec, NonFiniteMessage, OnDevice, mix_row, neighbor_sum_row
 from .network import ALGORITHM, MONITOR, ByteCounter, HEADER_BYTES
 from .rounds import TeamPlan
 
@@ -130,7 +130,7 @@ class SimNetwork:
             public = None
         own = [v.detach().cpu() for v in flat]
         inbox = CompressedTeamInbox(plan, own, heard, public, codec.gamma)
-        return _StackedOnDevice(inbox, vectors)
+        return OnDevice(inbox, vectors)
 
     def gather(self, vector: torch.Tensor, counter: TeamCounter, round: int = -1, dst: int = 0,
                purpose: str = MONITOR, channel: int = 0) -> List[torch.Tensor]:
@@ -141,17 +141,3 @@ class SimNetwork:
                 c.record(purpose, round, {dst: nbytes}, {})
         counter.robots[dst].record(purpose, round, {}, {j: nbytes for j in range(self.world_size) if j != dst})
         return [row.clone() for row in vector]
-
-
-class _StackedOnDevice:
-    def __init__(self, inbox: CompressedTeamInbox, like: Sequence[torch.Tensor]):
-        self.inbox, self.like, self.plan = inbox, like, inbox.plan
-
-    def _home(self, values):
-        return [v.to(x.device).view(x.shape) for v, x in zip(values, self.like)]
-
-    def mix(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.mix())
-
-    def neighbor_sum(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.neighbor_sum())
