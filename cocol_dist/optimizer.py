@@ -404,7 +404,7 @@ def suggested_consensus_step(compressor: comp.Compressor) -> float:
     """γ for error feedback: 1 where C(x) is close to x, smaller the less of x a message carries
     (measured on the least-squares and MNIST problems, docs/results/compression.md)."""
     if isinstance(compressor, (comp.TopK, comp.RandK)):
-        return min(1.0, max(0.05, 2.0 * compressor.fraction))
+        return min(1.0, max(0.05, 5.0 * compressor.fraction))
     return 1.0  # QSGD too: error feedback already scales it by 1/(1 + ω)
 
 
