@@ -186,3 +186,42 @@ def test_bad_settings_are_refused_at_construction():
         make(compression="qsgd:8", error_feedback=False, consensus_step=0.5)
     assert not make(compression="paper").error_feedback  # the reference ran without
     assert make(compression="qsgd:8").error_feedback and not make().error_feedback
+
+
+GLOO_RESUME = {"dsgt": {"compression": "topk:0.2", "consensus_step": 0.5},
+               "cocol": {"local_steps": 2, "compression": "theta=qsgd:4,y=sign"}}
+
+
+def _interrupted_and_straight(rank, n, phase, saved):
+    out = {}
+    for alg, opts in GLOO_RESUME.items():
+        cfg = {"algorithm": alg, "lr": 0.05, "rounds": 9, "options": opts, "topology": "random"}
+        if phase == "straight":
+            out[alg] = least_squares_run(rank, n, cfg)["snapshots"]
+        elif phase == "first":  # stop in the middle of a round, keep what a user would save
+            res = least_squares_run(rank, n, {**cfg, "stop_after": 5})
+            out[alg] = {"theta": res["theta"], "optimizer": res["optimizer"]}
+        else:
+            out[alg] = least_squares_run(rank, n, {**cfg, "resume": saved[rank][alg]})["snapshots"]
+    return out
+
+
+def test_a_gloo_team_resumed_from_checkpoints_repeats_the_compressed_run_exactly():
+    import io
+    straight = run_group(_interrupted_and_straight, 4, "straight", None, timeout=120)
+    saved = run_group(_interrupted_and_straight, 4, "first", None, timeout=120)
+    for s in saved:  # the neighbours' public copies travel through a real file
+        assert s["dsgt"]["optimizer"]["decentralized"]["compression"]["codecs"]
+    saved = [torch.load(io.BytesIO(_serialized(s)), weights_only=False) for s in saved]
+    resumed = run_group(_interrupted_and_straight, 4, "second", saved, timeout=120)
+    for rank in range(4):
+        for alg in GLOO_RESUME:
+            n = len(resumed[rank][alg])
+            assert torch.equal(torch.stack(resumed[rank][alg]), torch.stack(straight[rank][alg][-n:])), alg
+
+
+def _serialized(obj) -> bytes:
+    import io
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
