@@ -156,7 +156,7 @@ class Cast(Compressor):
     to: torch.dtype = torch.float16
 
     @property
-    def spec(self):  # type: ignore[override]
+    def spec(self):
         return {torch.float16: "fp16", torch.bfloat16: "bf16"}[self.to]
 
     def wire_bytes(self, d):
@@ -459,10 +459,10 @@ def resolve(spec: CompressionSpec, algorithm: str, streams: Sequence[str],
     if isinstance(spec, str):
         pairs = {}
         for part in spec.split(","):
-            key, sep, value = part.partition("=")
+            key, sep, text = part.partition("=")
             if not sep or not key.strip():
                 raise _bad(spec, f"{part!r} is not STREAM=SPEC", flag)
-            pairs[key.strip()] = value.strip()
+            pairs[key.strip()] = text.strip()
         spec = pairs
     unknown = sorted(set(spec) - set(streams))
     if unknown:

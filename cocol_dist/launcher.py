@@ -108,7 +108,8 @@ def launch_env(ifname: Optional[str] = None, base: Optional[Mapping[str, str]] =
     """
     env = dict(os.environ if base is None else base)
     env.setdefault("OMP_NUM_THREADS", "1")
-    if _check_ifname(ifname) is not None:
+    ifname = _check_ifname(ifname)
+    if ifname is not None:
         env["GLOO_SOCKET_IFNAME"] = ifname
     return env
 

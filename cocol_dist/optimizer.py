@@ -109,7 +109,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.algorithm_name = algorithm
         self._setup_compression(cls, compression, error_feedback, consensus_step, compression_seed)
         self.round, self.local_step, self.steps, self.gradient_evaluations = 0, 0, 0, 0
-        self._closure = None
+        self._closure: Optional[Callable] = None
 
     # -- construction helpers ---------------------------------------------------------------------
     def _check_hyperparameters(self, cls) -> None:

@@ -579,7 +579,7 @@ def _fmt_mb(mb) -> str:
     return f"{mb:.1f}" if abs(mb) >= 100 else f"{mb:.3g}"
 
 
-def _md_cell(s: str) -> str:
+def _md_cell(s: object) -> str:
     return str(s).replace("|", "\\|")
 
 
@@ -600,8 +600,8 @@ def markdown_table(runs, metric: str, thresholds: Sequence[float], higher_is_bet
     seeds = any(row["seeds"] > 1 for row in rows)
     op = "≥" if higher_is_better else "≤"
     header = ["run", f"final mean {_metric_name(metric)}"]
-    for t in thresholds:
-        t = f"{op}{_fmt(float(t))}"
+    for threshold in thresholds:
+        t = f"{op}{_fmt(float(threshold))}"
         header += [f"rounds to {t}", f"MB to {t}"] + ([f"env steps to {t}"] if env else []) + \
                   ([f"seeds {t}"] if seeds else [])
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|"]

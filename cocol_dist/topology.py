@@ -22,7 +22,7 @@ import hashlib
 import math
 import numbers
 import operator
-from typing import Callable, Dict, Hashable, List, Optional, Protocol
+from typing import Callable, Dict, List, Optional, Protocol
 
 import networkx as nx
 import numpy as np
@@ -300,7 +300,7 @@ def _search_radius(dist: np.ndarray, lo: float, hi: float) -> Optional[float]:
 # mixing weights
 
 
-def metropolis_row(graph: nx.Graph, i: Hashable) -> Dict[Hashable, float]:
+def metropolis_row(graph: nx.Graph, i: int) -> Dict[int, float]:
     """Row ``i`` of the Metropolis matrix, self weight included.
 
     Needs only the degrees of ``i`` and its neighbours (O(degree)), so a rank
@@ -308,7 +308,7 @@ def metropolis_row(graph: nx.Graph, i: Hashable) -> Dict[Hashable, float]:
     Assumes a simple graph (see :func:`check_graph`).
     """
     d_i = graph.degree[i]
-    row: Dict[Hashable, float] = {}
+    row: Dict[int, float] = {}
     total = 0.0
     for j in graph.adj[i]:
         w = 1.0 / (max(d_i, graph.degree[j]) + 1)

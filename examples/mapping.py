@@ -6,7 +6,8 @@ learn one occupancy map, talking only to robots within radio range (the paper's 
     python examples/mapping.py --algorithm centralized                                # one model, pooled scans
     python examples/mapping.py --backend sim --robots 7 --algorithm cocol             # all robots in one process
     # the paper's building and paths, at its scale, on a GPU (all robots in one process)
-    python examples/mapping.py --backend sim --robots 7 --floorplan ../shared/data/floorplans/cubicasa-32/floor_img.png \
+    python examples/mapping.py --backend sim --robots 7 \
+        --floorplan ../shared/data/floorplans/cubicasa-32/floor_img.png \
         --trajectories ../shared/data/floorplans/cubicasa-32/tight_paths --batch-size 12500 --val-scans 500 \
         --rounds 4000 --eval-every 20 --device cuda --sim-batching vmap
     cocol-dist floorplan --floorplan PLAN.png --scenario high --out plan/            # paths for your own building

@@ -9,7 +9,7 @@ dsgt, kgt) and allreduce reach θ* to machine precision (about 1e-15) and dsgd s
 """
 import time
 
-_STARTED = time.time()  # noqa: E402 (before the imports, which are most of the start-up)
+_STARTED = time.time()  # before the imports, which are most of the start-up (E402 is off for this file)
 
 import argparse
 import sys
