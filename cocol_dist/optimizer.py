@@ -7,7 +7,7 @@ algorithms work on a single vector θ and a message is one buffer, with no copy 
 from __future__ import annotations
 
 import itertools
-from typing import Callable, Dict, Iterable, Optional
+from typing import Any, Callable, Dict, Iterable, List, Optional, Protocol, Sequence
 
 import psutil
 import torch
@@ -22,6 +22,24 @@ from .rounds import RoundPlanner, uniform_weights
 INNER_OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}
 _channels = itertools.count()  # one message channel per optimizer, in creation order (same on every rank)
 _default_network: Optional[ProcessGroupNetwork] = None
+
+
+class Network(Protocol):
+    """The exchange backend an optimizer drives: `ProcessGroupNetwork` (one robot per process) or
+    `SimNetwork` (the whole team in one process). The optimizer hands a network back only the counters
+    and plans of that same backend."""
+
+    rank: int
+    world_size: int
+    stacked: bool
+
+    def new_counter(self) -> Any: ...
+
+    def exchange(self, vectors: Sequence[torch.Tensor], plan: Any, counter: Any, purpose: str = ...,
+                 channel: int = ..., codec: Optional[MessageCodec] = ...) -> Any: ...
+
+    def gather(self, vector: torch.Tensor, counter: Any, round: int = ..., dst: int = ..., purpose: str = ...,
+               channel: int = ...) -> Optional[List[torch.Tensor]]: ...
 
 
 def default_network() -> ProcessGroupNetwork:
@@ -64,7 +82,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
     def __init__(self, params: Iterable, algorithm: str = "cocol", topology=None, lr: float = 5e-3, *,
                  inner: Optional[str] = None, inner_options: Optional[dict] = None,
                  reset_inner: Optional[bool] = None, weights: Optional[Callable] = None,
-                 network: Optional[ProcessGroupNetwork] = None, tracking_gradient: Optional[str] = None,
+                 network: Optional[Network] = None, tracking_gradient: Optional[str] = None,
                  compression: comp.CompressionSpec = None, error_feedback: Optional[bool] = None,
                  consensus_step: Optional[float] = None, compression_seed: int = 0,
                  **hyperparameters):
@@ -79,7 +97,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         super().__init__(params, defaults)
         self._check_hyperparameters(cls)
 
-        self.network = network if network is not None else default_network()
+        self.network: Network = network if network is not None else default_network()
         self.rank, self.world_size = self.network.rank, self.network.world_size
         self.stacked = self.network.stacked  # simulated team: every tensor carries the robots along dim 0
         self.channel = next(_channels)

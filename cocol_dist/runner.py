@@ -25,7 +25,7 @@ import random
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -90,8 +90,8 @@ class Task:
 
     topologies: tuple = ()                   # extra --topology choices this task builds itself
 
-    def add_arguments(self, parser: argparse.ArgumentParser) -> None:
-        pass
+    def add_arguments(self, group: argparse._ArgumentGroup) -> None:
+        """Add the task's own flags to its group of the run's parser."""
 
     def configure(self, args: argparse.Namespace) -> None:
         """Adjust or check the parsed flags before the run starts (e.g. derive --rounds from a task's
@@ -431,10 +431,9 @@ def resumable_config(cfg: dict) -> dict:
 
 
 def summarize(metrics: List[Dict[str, float]]) -> dict:
-    names = list(metrics[0])
-    row = {"robots": {m: [float(r[m]) for r in metrics] for m in names}}
-    for m in names:
-        values = row["robots"][m]
+    per_robot = {m: [float(r[m]) for r in metrics] for m in metrics[0]}
+    row: Dict[str, object] = {"robots": per_robot}
+    for m, values in per_robot.items():
         row[f"{m}_mean"] = float(np.mean(values))
         row[f"{m}_min"] = float(np.min(values))
         row[f"{m}_max"] = float(np.max(values))
@@ -530,7 +529,8 @@ class Session:
         self.round = self.steps = self.gradients = 0
         self.elapsed_before = 0.0
         resume_offset = self._together(self._resume) if args.resume else None
-        self.log = self.progress = None
+        self.log: Optional[RunLog] = None  # rank 0 writes the log and shows the progress
+        self.progress: Optional[Progress] = None
         self._together(lambda: self._open_log(resume_offset))
         if self.rank == 0:
             self.progress = Progress(args.rounds, enabled=not args.no_progress)
@@ -552,8 +552,10 @@ class Session:
         with the message of the lowest failing rank: the team ends at once with one line, instead of the
         others waiting for a robot that has left. Another exception is re-raised where it happened (with
         its traceback); the other ranks stop with a line naming that rank."""
+        message: str = ""
+        error: Optional[BaseException] = None
         try:
-            result, message, error = step(), None, None
+            result = step()
         except SystemExit as exc:
             if not isinstance(exc.code, str):
                 raise
@@ -568,7 +570,7 @@ class Session:
         first = runtime.allreduce_min_int(self.rank if error is not None else self.n)
         if first == self.n:
             return result
-        if self.rank == first and not isinstance(error, SystemExit):
+        if self.rank == first and error is not None and not isinstance(error, SystemExit):
             _broadcast_text(message, first)
             raise error
         raise SystemExit(_broadcast_text(message if self.rank == first else "", first)) from None
@@ -669,6 +671,7 @@ class Session:
             metrics = self.robot.evaluate()
         self.model.train()
         local_rows = metrics if isinstance(metrics, list) else [metrics]
+        traffic: List[Tuple[int, ...]]
         if self.centralized:
             rows, vectors, traffic = [{m: r[m] for m in task.metrics} for r in local_rows], None, [(0, 0, 0)]
         else:
@@ -692,6 +695,7 @@ class Session:
         if self.robot.log_fields is not None:
             row.update(self.robot.log_fields())
         row.update(summarize(rows))
+        assert self.log is not None and self.progress is not None  # rank 0: the others returned above
         self.log.append(row)
         self.last_row = row
         self.progress.show(row, task.metrics[0])
@@ -752,6 +756,7 @@ class Session:
         else:
             torch.save(self.model.state_dict(), os.path.join(models_dir, f"robot{self.rank}.pt"))
         if self.rank == 0:
+            assert self.log is not None and self.progress is not None
             self.progress.close()
             self.log.close()
             print(f"[{self.task.name}] done in {time.perf_counter() - self.start:.1f} s: "

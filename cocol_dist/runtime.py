@@ -10,6 +10,8 @@ import os
 import time
 import socket
 
+from typing import Any, Dict
+
 import torch
 import torch.distributed as dist
 
@@ -42,7 +44,7 @@ def init(backend: str = "gloo", timeout: float = DEFAULT_TIMEOUT_S, threads: int
         torch.set_num_threads(int(threads))
     if timeout is None or timeout <= 0:
         raise ValueError(f"timeout must be a positive number of seconds, got {timeout!r}")
-    kwargs = dict(backend=backend, timeout=datetime.timedelta(seconds=float(timeout)))
+    kwargs: Dict[str, Any] = dict(backend=backend, timeout=datetime.timedelta(seconds=float(timeout)))
     if init_method is not None:
         kwargs.update(init_method=init_method, rank=rank, world_size=world_size)
     else:

@@ -99,7 +99,7 @@ IMAGE_SHAPE = (28, 28)
 OFFLINE_HINT = "../shared/data/mnist"
 
 # IDX type codes -> big-endian numpy dtypes.
-_IDX_DTYPES = {
+_IDX_DTYPES: Dict[int, np.dtype] = {
     0x08: np.dtype(">u1"),
     0x09: np.dtype(">i1"),
     0x0B: np.dtype(">i2"),
@@ -259,19 +259,19 @@ def verify_md5(path: PathLike, md5: str) -> bool:
 def _progress_bar(name: str, total: Optional[int]) -> Callable[[int], None]:
     """Return ``update(nbytes)``; ``update(-1)`` closes. tqdm if available."""
     try:
-        from tqdm import tqdm  # type: ignore
+        from tqdm import tqdm
     except ImportError:
         tqdm = None
     if tqdm is not None:
         bar = tqdm(total=total, unit="B", unit_scale=True, desc=name, file=sys.stderr)
 
-        def update(n: int) -> None:
+        def update_bar(n: int) -> None:
             if n < 0:
                 bar.close()
             else:
                 bar.update(n)
 
-        return update
+        return update_bar
 
     state = {"done": 0, "shown": -1}
 
@@ -487,17 +487,19 @@ def load(
         _download(ddir, mirrors=mirrors, progress=progress, checksums=sums)
     found = {name: _find(ddir, name) for name in FILES}
     cache = _is_cache(ddir)  # a bad file in the download cache may be deleted; in the user's own folder, not
+    train_images, train_labels, test_images, test_labels = (
+        found[name] for name in (TRAIN_IMAGES, TRAIN_LABELS, TEST_IMAGES, TEST_LABELS))
 
-    if all(found.values()):
-        tr_x, tr_y = _read_pair(found[TRAIN_IMAGES], found[TRAIN_LABELS], sums, cache)
-        va_x, va_y = _read_pair(found[TEST_IMAGES], found[TEST_LABELS], sums, cache)
+    if train_images and train_labels and test_images and test_labels:
+        tr_x, tr_y = _read_pair(train_images, train_labels, sums, cache)
+        va_x, va_y = _read_pair(test_images, test_labels, sums, cache)
         source = (
             f"full MNIST: {len(tr_y)} train / {len(va_y)} test "
             "(validation = official test set)"
         )
         full = True
-    elif found[TEST_IMAGES] and found[TEST_LABELS]:
-        x, y = _read_pair(found[TEST_IMAGES], found[TEST_LABELS], sums, cache)
+    elif test_images and test_labels:
+        x, y = _read_pair(test_images, test_labels, sums, cache)
         tr_idx, va_idx = stratified_split(y, val_fraction, seed)
         tr_x, tr_y, va_x, va_y = x[tr_idx], y[tr_idx], x[va_idx], y[va_idx]
         source = (
