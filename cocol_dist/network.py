@@ -21,7 +21,7 @@ import time
 import zlib
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import torch
 import torch.distributed as dist
@@ -228,7 +228,7 @@ class ProcessGroupNetwork:
     def new_counter(self) -> ByteCounter:
         return ByteCounter()
 
-    def _in_order(self, works: Dict[int, object], what: str, round: int):
+    def _in_order(self, works: Mapping[int, object], what: str, round: int):
         """Yield the peers of `works` once their receives have completed, in rank order. (gloo's
         point-to-point works only complete inside wait(), so they cannot be polled in arrival order.)"""
         for j, work in works.items():
@@ -327,7 +327,7 @@ class ProcessGroupNetwork:
 
     # -- the exchange ----------------------------------------------------------------------------
     def exchange(self, vectors: Sequence[torch.Tensor], plan: RoundPlan, counter: ByteCounter,
-                 purpose: str = ALGORITHM, channel: int = 0, codec: Optional[MessageCodec] = None) -> Inbox:
+                 purpose: str = ALGORITHM, channel: int = 0, codec: Optional[MessageCodec] = None) -> OnDevice:
         """Send `vectors` (encoded by `codec`; uncompressed without one) to every neighbour of `plan`
         as one message each, receive theirs."""
         started = time.perf_counter()
