@@ -327,7 +327,7 @@ class ProcessGroupNetwork:
 
     # -- the exchange ----------------------------------------------------------------------------
     def exchange(self, vectors: Sequence[torch.Tensor], plan: RoundPlan, counter: ByteCounter,
-                 purpose: str = ALGORITHM, channel: int = 0, codec: Optional[MessageCodec] = None) -> OnDevice:
+                 purpose: str = ALGORITHM, channel: int = 0, codec: Optional[MessageCodec] = None) -> Inbox | OnDevice:
         """Send `vectors` (encoded by `codec`; uncompressed without one) to every neighbour of `plan`
         as one message each, receive theirs."""
         started = time.perf_counter()
