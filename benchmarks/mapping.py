@@ -357,7 +357,8 @@ a loop; `path_overlap`: the share of a loop's grid cells another loop also visit
 near a wall, no wall between consecutive scans, team coverage ≥ 0.9, per-robot coverage and exclusivity by
 scenario).
 
-| scenario | paths | a robot sees (min–max) | the team sees | seen by that robot alone (mean) | overlap (mean) | scans per robot | length (px) |
+| scenario | paths | a robot sees (min–max) | the team sees | seen by that robot alone (mean) | overlap (mean) \
+| scans per robot | length (px) |
 |---|---|---:|---:|---:|---:|---:|---:|
 {chr(10).join(rows)}
 
@@ -393,7 +394,8 @@ def _speed_section(args) -> str:
              f"{s.get('repeats', 1)} times each and the fastest of each is shown). Setting: 7 robots, "
              f"CoCoL with Adam and T = 5 ({a['gradients_per_round']:.0f} gradients per robot per round), "
              f"{args.batch_size:,}-point batches, 500 validation scans, the 201 × 271 SSIM grid.", "",
-             f"| | before ({s['baseline']}) | after, first run (scans computed, cached) | after (scans from the cache) |",
+             f"| | before ({s['baseline']}) | after, first run (scans computed, cached) | "
+             "after (scans from the cache) |",
              "|---|---:|---:|---:|",
              f"| setup (plan, paths, every robot's scans, validation scans) (s) | {b['setup_s']:.1f} | "
              f"{first['setup_s']:.1f} | {a['setup_s']:.1f} |",
@@ -403,9 +405,10 @@ def _speed_section(args) -> str:
              f"{a['evaluate_s']:.2f} |",
              f"| per round, evaluating every 20 rounds (the paper) (s) | {per_round(b, 20):.2f} | "
              f"{per_round(first, 20):.2f} | {per_round(a, 20):.2f} |",
-             f"| per round, evaluating every 100 rounds (s) | {per_round(b, 100):.2f} | {per_round(first, 100):.2f} | "
-             f"{per_round(a, 100):.2f} |",
-             f"| the paper's 4000 rounds, evaluating every 20 (h) | {(b['setup_s'] + 4000 * per_round(b, 20)) / 3600:.2f} | "
+             f"| per round, evaluating every 100 rounds (s) | {per_round(b, 100):.2f} | "
+             f"{per_round(first, 100):.2f} | {per_round(a, 100):.2f} |",
+             f"| the paper's 4000 rounds, evaluating every 20 (h) | "
+             f"{(b['setup_s'] + 4000 * per_round(b, 20)) / 3600:.2f} | "
              f"{(first['setup_s'] + 4000 * per_round(first, 20)) / 3600:.2f} | "
              f"{(a['setup_s'] + 4000 * per_round(a, 20)) / 3600:.2f} |", "",
              "Where one round's time goes (this checkout, measured in-process):", "",
@@ -417,15 +420,17 @@ def _speed_section(args) -> str:
     big = next(r for r in s["scaling"] if r["robots"] == 7 and r["batch"] == 12500)
     per_point = [1e6 * r["loop"] / (r["robots"] * r["batch"]) for r in s["scaling"]]
     lines += ["", f"What this shows. Setup falls from {b['setup_s']:.0f} s to {a['setup_s']:.0f} s: the lidar scans "
-              f"({c['lidar: every robot' + chr(39) + 's scans, computed']:.0f} s for the seven paths) are read from the "
-              f"cache in {c['lidar: every robot' + chr(39) + 's scans, read from the cache']:.2f} s. A training round "
+              f"({c['lidar: every robot' + chr(39) + 's scans, computed']:.0f} s for the seven paths) are read from "
+              f"the cache in {c['lidar: every robot' + chr(39) + 's scans, read from the cache']:.2f} s. "
+              "A training round "
               f"is {a['gradients_per_round']:.0f} gradients of every robot, {a['gradients_per_round'] * loop:.1f} s of "
               f"its {a['train_round_s']:.1f} s, and that compute is the same before and after (the two columns differ "
               f"by {100 * abs(a['train_round_s'] / b['train_round_s'] - 1):.0f} %, the noise of the shared cores): on "
               f"this CPU the FourierNets' matrix products and sine/ReLU passes over 12,500 × 256 activations are "
               f"compute-bound, so batching the robots does not pay: vmap takes {vmap / loop:.1f} times as long as "
               f"the loop at 7 robots × 12,500 points ({big['vmap'] / big['loop']:.1f} times in the scaling table) "
-              f"and evaluating with vmap {c['evaluation: every robot (vmap)'] / c['evaluation: every robot (loop)']:.1f} "
+              "and evaluating with vmap "
+              f"{c['evaluation: every robot (vmap)'] / c['evaluation: every robot (loop)']:.1f} "
               "times as long, which is why `loop` stays the default on a CPU (at 1,000-point batches the two are "
               "on par). On a GPU, where one batched kernel replaces seven small ones, vmap is the documented setting "
               "(not measured here: no GPU). The cost grows in proportion to robots × batch: the last column, "
@@ -522,7 +527,8 @@ The time-varying graph (disk of radius 1500 px around the robots' positions): ov
 rounds run, {graph['min']} to {graph['max']} edges per round (mean {graph['mean']:.1f}, of 21 possible),
 {graph['disconnected']} disconnected rounds; over the paper's {full['rounds']} rounds, {full['min']} to
 {full['max']} (mean {full['mean']:.1f}), {full['disconnected']} disconnected rounds.
-Wall time per run (s, mean over seeds): {', '.join(f'{label} {sum(v) / len(v):.0f}' for label, v in per_label.items() if v)}.
+Wall time per run (s, mean over seeds): \
+{', '.join(f'{label} {sum(v) / len(v):.0f}' for label, v in per_label.items() if v)}.
 """)
     cmd = ("python benchmarks/mapping.py " + " ".join(
         [f"--rounds {args.rounds}", f"--eval-every {args.eval_every}", f"--batch-size {args.batch_size}",
@@ -557,7 +563,8 @@ robot trains on its latest {data.get('window')} scans and moves {data.get('scans
 Simulated network (same algorithms and byte accounting as gloo), float32 messages.
 
 **Which fraction of the budget.** The paper runs 4000 rounds. {cost} {len(RUNS) * len(SCENARIOS) * len(args.seeds)}
-runs ({len(RUNS)} settings × {len(SCENARIOS)} scenarios × {len(args.seeds)} seeds) do not fit; the benchmark ran the first
+runs ({len(RUNS)} settings × {len(SCENARIOS)} scenarios × {len(args.seeds)} seeds) do not fit; the benchmark ran \
+the first
 **{args.rounds} rounds ({100 * fraction:.2g} % of the paper's)** of every run, with the lr schedule of the full
 4000-round run (`--schedule-rounds {args.schedule_rounds}`), evaluated every {args.eval_every} rounds. In
 {args.rounds} rounds a robot advances {args.rounds * step} of its {poses_range} poses and has seen the scans of

@@ -407,7 +407,8 @@ def generate_floorplan(
     if height < 2 * min_cell + corridor_cell or width < 2 * min_cell + corridor_cell:
         raise ValueError(
             f"generate_floorplan: size {size} is too small for rooms of {min_room} px and a "
-            f"{corridor_width} px corridor (need about {2 * min_cell + corridor_cell + 2 * (margin + outer_wall)} px per side)"
+            f"{corridor_width} px corridor (need about {2 * min_cell + corridor_cell + 2 * (margin + outer_wall)} px "
+            "per side)"
         )
     if door_width + 2 * DOOR_JAMB > min_room:
         raise ValueError(f"generate_floorplan: door_width {door_width} does not fit a {min_room} px room")

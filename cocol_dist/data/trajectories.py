@@ -665,11 +665,11 @@ def coverage(
     """How much of the free space each robot sees from its path, and the team together.
 
     ``paths`` are normalised (K, 2) arrays (waypoints or interpolated poses), read as closed
-    polylines and sampled every COVERAGE_SAMPLE_FRACTION of the sight range. From each sample, ``rays`` rays run up to ``sight_range``
-    pixels (default COVERAGE_RANGE_FRACTION of the larger side) or to the first wall; the polygon they
-    span (filled with PIL's ``ImageDraw.polygon``) is what the robot sees there. The free space is counted on
-    a grid of ``cell``-pixel squares (default: about 400 along the larger side); a square holding
-    any wall pixel is a wall. Returns
+    polylines and sampled every COVERAGE_SAMPLE_FRACTION of the sight range. From each sample, ``rays`` rays
+    run up to ``sight_range`` pixels (default COVERAGE_RANGE_FRACTION of the larger side) or to the first
+    wall; the polygon they span (filled with PIL's ``ImageDraw.polygon``) is what the robot sees there. The
+    free space is counted on a grid of ``cell``-pixel squares (default: about 400 along the larger side); a
+    square holding any wall pixel is a wall. Returns
     ``robot`` (N,): the fraction of the free space robot i sees;
     ``team``: the fraction some robot sees;
     ``exclusive`` (N,): the fraction of what robot i sees that no other robot sees.

@@ -202,7 +202,8 @@ def _stride(shape) -> int:
 
 def predict_grid(model: nn.Module, world: World) -> np.ndarray:
     """A robot's occupancy prediction on the evaluation grid, shaped like `world.mesh_truth`."""
-    return _predict(lambda xy: model(xy).unsqueeze(0), world.mesh_xy)[0].reshape(world.mesh_truth.shape).double().numpy()
+    prediction = _predict(lambda xy: model(xy).unsqueeze(0), world.mesh_xy)[0]
+    return prediction.reshape(world.mesh_truth.shape).double().numpy()
 
 
 def _predict(models, xy: torch.Tensor) -> torch.Tensor:
