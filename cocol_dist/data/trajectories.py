@@ -40,7 +40,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Union
+from typing import Dict, Iterable, List, Optional, Sequence, TypedDict, Union
 
 import networkx as nx
 import numpy as np
@@ -273,10 +273,10 @@ class _Planner:
         self.node_cell = rows_cols  # (n, 2) coarse (i, j)
         self.node_pixel = rows_cols * self.step  # (n, 2) pixel (row, col)
         self.node_distance = node_distance
-        self._dist = self._pred = None
+        self._dist = self._pred = np.empty((0, 0))  # set by solve()
         self._row: Dict[int, int] = {}
 
-    def solve(self, sources: Sequence[int], graph=None) -> None:
+    def solve(self, sources: Iterable[int], graph=None) -> None:
         """Single-source shortest paths from every node in ``sources`` (one csgraph call) on the
         planner graph, or on ``graph`` (the same nodes, other edge costs)."""
         sources = sorted(set(int(s) for s in sources))
@@ -379,12 +379,12 @@ def _partition(planner: _Planner, robots: int, rng: np.random.Generator) -> np.n
     usable = np.flatnonzero(planner.usable)
     if len(usable) < robots:
         raise ValueError(f"generate_trajectories: the free space is too small for {robots} robots")
-    seeds = [int(rng.choice(usable))]
-    nearest = csgraph.dijkstra(planner.graph, directed=False, indices=seeds[0])
+    chosen = [int(rng.choice(usable))]
+    nearest = csgraph.dijkstra(planner.graph, directed=False, indices=chosen[0])
     for _ in range(1, robots):
-        seeds.append(int(usable[np.argmax(nearest[usable])]))
-        nearest = np.minimum(nearest, csgraph.dijkstra(planner.graph, directed=False, indices=seeds[-1]))
-    seeds = np.array(seeds)
+        chosen.append(int(usable[np.argmax(nearest[usable])]))
+        nearest = np.minimum(nearest, csgraph.dijkstra(planner.graph, directed=False, indices=chosen[-1]))
+    seeds = np.array(chosen)
     target = len(usable) / robots
     scale = planner.step * np.sqrt(target)  # a cell's radius, in route length
     offsets = np.zeros(robots)
@@ -403,6 +403,7 @@ def _partition(planner: _Planner, robots: int, rng: np.random.Generator) -> np.n
                 seeds[i] = members[np.argmin(np.sum((pix[members] - centre) ** 2, axis=1))]
         offsets += PARTITION_GAIN * scale * (sizes / target - 1.0)
         offsets -= offsets.min()
+    assert best is not None  # the first iteration's spread is finite
     best = best.copy()
     best[~planner.usable] = -1
     return best
@@ -526,6 +527,7 @@ def _waypoints_for_scans(route_xy, scans: int, points_per_segment: int, is_safe)
             high = start
         else:
             low = start
+    assert best is not None  # set by the first attempt
     return best
 
 
@@ -655,13 +657,21 @@ def path_overlap(paths: Sequence[np.ndarray], shape: Sequence[int], cell_size: O
 # Coverage metric
 
 
+class Coverage(TypedDict):
+    """What :func:`coverage` returns (fractions in [0, 1])."""
+
+    robot: np.ndarray
+    team: float
+    exclusive: np.ndarray
+
+
 def coverage(
     paths: Sequence[np.ndarray],
     occupancy,
     sight_range: Optional[float] = None,
     rays: int = COVERAGE_RAYS,
     cell: Optional[int] = None,
-) -> Dict[str, np.ndarray]:
+) -> Coverage:
     """How much of the free space each robot sees from its path, and the team together.
 
     ``paths`` are normalised (K, 2) arrays (waypoints or interpolated poses), read as closed

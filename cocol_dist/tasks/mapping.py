@@ -96,7 +96,7 @@ def cached_scans(lidar, poses: np.ndarray, plan_key: str, cache_dir: Optional[st
     scans = lidar.scan(poses)
     xy, labels = scans[..., :2].astype(np.float32), scans[..., 2].astype(np.uint8)
     if path:
-        os.makedirs(cache_dir, exist_ok=True)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
         tmp = f"{path}.{os.getpid()}.tmp.npz"
         np.savez(tmp, xy=xy, labels=labels)
         os.replace(tmp, path)
@@ -217,10 +217,10 @@ def evaluate_models(models, world: World) -> List[dict]:
     (a StackedModel with shared_input, batched over the robots with vmap when it vectorises)."""
     grids = _predict(models, world.mesh_xy).reshape(-1, *world.mesh_truth.shape).double().numpy()
     with torch.no_grad():
-        bce = sum(F.binary_cross_entropy(
+        bce = sum((F.binary_cross_entropy(
             models(world.val_xy[i:i + EVAL_CHUNK]),
             world.val_labels[i:i + EVAL_CHUNK].expand(len(grids), -1), reduction="none").sum(dim=1).double().cpu()
-            for i in range(0, len(world.val_xy), EVAL_CHUNK))
+            for i in range(0, len(world.val_xy), EVAL_CHUNK)), torch.zeros(len(grids), dtype=torch.float64))
     return [{**map_metrics(grid, world.mesh_truth), "val_loss": float(b) / len(world.val_xy)}
             for grid, b in zip(grids, bce)]
 
