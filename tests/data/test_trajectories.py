@@ -263,7 +263,8 @@ def test_real_plan_coverage_follows_the_scenario(real_plan, real_paths):
     # high: each robot sees its own part: a share near 1/7, most of it seen by no other robot
     assert high["robot"].max() <= 0.3 and high["robot"].max() <= 2.0 * high["robot"].min(), high
     assert high["exclusive"].mean() >= 0.7 and high["exclusive"].min() >= 0.5, high
-    overlap_low, overlap_high = path_overlap(real_paths["low"], real_plan.shape), path_overlap(real_paths["high"], real_plan.shape)
+    overlap_low = path_overlap(real_paths["low"], real_plan.shape)
+    overlap_high = path_overlap(real_paths["high"], real_plan.shape)
     assert overlap_low.mean() > 0.7 and overlap_high.mean() < 0.1
 
 

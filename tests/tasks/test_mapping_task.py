@@ -70,7 +70,8 @@ def test_seven_robots_map_together_over_gloo(tmp_path):
     # bytes follow the moving graph: Σ over rounds of 2·edges messages of 2 vectors (θ̂, y) of 25,601 floats
     config = json.load(open(out / "config.json"))
     task = MappingTask()
-    world = task.world({**config, "floorplan": str(out / "floorplan.png"), "trajectories": str(out / "trajectories")}, 7)
+    world = task.world({**config, "floorplan": str(out / "floorplan.png"), "trajectories": str(out / "trajectories")},
+                       7)
     schedule = _DiskSchedule(_Positions(world.poses, 40, 5), world.radius)
     messages = sum(2 * schedule(k).number_of_edges() for k in range(6))
     per_stream = aligned(25601 * 4)  # float32 vectors, each padded to the codec's alignment
