@@ -74,7 +74,8 @@ def main():
                     help=f"PPO iterations per run (the paper: {PAPER_ITERATIONS} = 10M of its timesteps)")
     ap.add_argument("--adam-lr", type=float, default=0.0,
                     help="lr of the Adam-based runs (0: the paper's 3e-4)")
-    ap.add_argument("--envs", type=int, default=14, help="batched worlds per process (14: a rollout's episodes at once)")
+    ap.add_argument("--envs", type=int, default=14,
+                    help="batched worlds per process (14: a rollout's episodes at once)")
     ap.add_argument("--backend", default="sim", choices=["sim", "gloo"],
                     help="decentralized runs: the three predators in one process (sim) or three gloo processes")
     ap.add_argument("--jobs", type=int, default=1, help="runs at a time")

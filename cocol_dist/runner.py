@@ -82,8 +82,8 @@ class Task:
     """Subclass per example: name, defaults, extra flags, and `robot(cfg, rank, n)`."""
     name = "task"
     metrics: tuple = ()                      # metric names evaluate() returns, the primary one first
-    default_rounds = 100
-    default_eval_every = 20
+    default_rounds: Optional[int] = 100       # None: the task derives it in configure()
+    default_eval_every: Optional[int] = 20
     default_topology = "ring"
     higher_is_better = True                  # direction of the primary metric (for --stop-at)
     sim_batching = "loop"                    # measured faster than vmap for small CNNs on CPU

@@ -34,12 +34,13 @@ import hashlib
 from typing import Any, Callable
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from .predator_prey import (
     ACT_DIM, ACTION_HIGH, ACTION_LOW, CAPTURE_REWARD, CONTACT_FORCE, CONTACT_MARGIN, DAMPING,
     DEFAULT_EPISODE_STEPS, DISTANCE_WEIGHT, DT, LANDMARK_POSITIONS, LANDMARK_SIZE, MINUS_X, MINUS_Y,
-    NUM_PREDATORS, NUM_PREY, OBS_DIM, PLUS_X, PLUS_Y, PREDATOR_ACCEL, PREDATOR_MAX_SPEED, PREDATOR_SIZE,
+    NUM_PREDATORS, NUM_PREY, PLUS_X, PLUS_Y, PREDATOR_ACCEL, PREDATOR_MAX_SPEED, PREDATOR_SIZE,
     PREY_ACCEL, PREY_BOUND, PREY_MAX_SPEED, PREY_SIZE, SPAWN_RANGE, episode_seed,
 )
 
@@ -82,7 +83,7 @@ class BatchedPredatorPrey:
             raise ValueError(f"episode_steps must be >= 1, got {episode_steps}")
         self.n_envs, self.seed, self.episode_steps = int(n_envs), int(seed), int(episode_steps)
         self.device = torch.device(device)
-        f64 = dict(dtype=torch.float64, device=self.device)
+        f64: dict[str, Any] = dict(dtype=torch.float64, device=self.device)
         # Internal layout: coordinate, agent (or entity), world — the world index innermost, so every
         # elementwise kernel runs over N contiguous values.  `pos`/`vel` give the (N, 4, 2) views.
         self._landmarks = torch.tensor(LANDMARK_POSITIONS, **f64).T[:, :, None]  # (2, 8, 1)
@@ -103,7 +104,7 @@ class BatchedPredatorPrey:
         self._p = torch.zeros(2, NUM_AGENTS, self.n_envs, **f64)
         self._v = torch.zeros(2, NUM_AGENTS, self.n_envs, **f64)
         self.episode_index = 0  # index of the first episode the next reset() starts
-        self.cycle = None  # env cycles into the current episodes; None before the first reset
+        self.cycle: int | None = None  # env cycles into the current episodes; None before the first reset
 
     @property
     def pos(self) -> torch.Tensor:
@@ -254,11 +255,11 @@ def record_batched_episode(policy_fn: Callable[[np.ndarray], Any], path: str, se
     try:
         canvas.reset(episode=episode + world)  # the same spawn: the camera range mpe2 would use
         obs = env.reset(episode=episode)
-        frames = []
+        frames: list[npt.ArrayLike] = []
         for _ in range(episode_steps + 1):
             canvas.set_world_state(env.world_state()[world].cpu().numpy())
             frames.append(canvas.render_frame())
-            if env.cycle >= episode_steps:
+            if env.cycle is not None and env.cycle >= episode_steps:
                 break
             obs, _, _ = env.step(policy_fn(obs.cpu().numpy()))
     finally:

@@ -35,6 +35,7 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 import numpy as np  # noqa: E402
+import numpy.typing as npt  # noqa: E402
 from mpe2._mpe_utils.simple_env import SimpleEnv, make_env  # noqa: E402
 from mpe2.simple_tag.simple_tag import Scenario as _TagScenario  # noqa: E402
 from pettingzoo.utils.conversions import parallel_wrapper_fn  # noqa: E402
@@ -187,7 +188,7 @@ class PredatorPrey:
         self._predators = [a for a in self.world.agents if a.adversary]
         self._prey = next(a for a in self.world.agents if not a.adversary)
         self.episode_index = 0  # index of the next episode reset() starts
-        self.cycle = None  # env cycles into the current episode; None before the first reset
+        self.cycle: int | None = None  # env cycles into the current episode; None before the first reset
 
     def reset(self, seed: int | None = None, episode: int | None = None) -> np.ndarray:
         """Start the next episode; returns the predators' observations, shape (3, 12) float32.
@@ -289,7 +290,7 @@ def record_episode(policy_fn: Callable[[np.ndarray], Any], path: str, seed: int,
     env = PredatorPrey(seed, episode_steps=episode_steps, render_mode="rgb_array")
     try:
         obs = env.reset(episode=episode)
-        frames = [env.render_frame()]
+        frames: list[npt.ArrayLike] = [env.render_frame()]
         for _ in range(episode_steps):
             obs, _, _ = env.step(policy_fn(obs))
             frames.append(env.render_frame())

@@ -116,7 +116,7 @@ class Critic(nn.Module):
         return self.net(_as_tensor(obs)).squeeze(-1)
 
 
-def rewards_to_go(episode_rewards: Sequence[Sequence[float]], gamma: float = GAMMA) -> np.ndarray:
+def rewards_to_go(episode_rewards: Sequence[Sequence[float] | np.ndarray], gamma: float = GAMMA) -> np.ndarray:
     """Discounted Monte-Carlo returns G_t = r_t + gamma G_{t+1}, per episode, concatenated."""
     out = []
     for rewards in episode_rewards:
@@ -150,7 +150,7 @@ def normalize_advantages(adv: torch.Tensor) -> torch.Tensor:
     return (adv - adv.mean()) / (adv.std() + ADV_EPS)
 
 
-def build_batch(critic: Critic, obs, actions, log_probs, episode_rewards: Sequence[Sequence[float]],
+def build_batch(critic: Critic, obs, actions, log_probs, episode_rewards: Sequence[Sequence[float] | np.ndarray],
                 episode_returns: Sequence[float] = (), env_steps: int = 0,
                 gamma: float = GAMMA) -> Batch:
     """Batch from flat transitions (episodes concatenated in order) and their per-episode rewards."""
@@ -309,9 +309,9 @@ def collect_batched(env, choose_actions: ChooseActions, episodes: int = EPISODES
         ep_obs, ep_act, ep_logp, ep_rew = [], [], [], []
         done = False
         while not done:
-            actions, log_probs = choose_actions(obs)
-            actions = torch.as_tensor(actions, dtype=torch.float32)
-            log_probs = torch.as_tensor(log_probs, dtype=torch.float32)
+            chosen, chosen_log_probs = choose_actions(obs)
+            actions = torch.as_tensor(chosen, dtype=torch.float32)
+            log_probs = torch.as_tensor(chosen_log_probs, dtype=torch.float32)
             if actions.shape != (n, obs.shape[1], ACT_DIM) or log_probs.shape != (n, obs.shape[1]):
                 raise ValueError(f"choose_actions must return actions ({n}, {obs.shape[1]}, {ACT_DIM}) and "
                                  f"log_probs ({n}, {obs.shape[1]}), got {tuple(actions.shape)} and "

@@ -122,6 +122,7 @@ class SharedWorld:
 
     def _share_policies(self) -> None:
         theirs = self._exchange(torch.nn.utils.parameters_to_vector(self.actor.parameters()))
+        assert self.team is not None  # sync="policies" keeps a copy of every robot's actor
         with torch.no_grad():
             for j, vector in theirs.items():
                 torch.nn.utils.vector_to_parameters(vector, self.team[j].parameters())
@@ -397,7 +398,8 @@ def make_env(cfg: dict):
 
 def describe_env(cfg: dict) -> str:
     if cfg.get("envs"):
-        return f"batched predator-prey (port of mpe2 simple_tag, paper scenario), {cfg['envs']} worlds, seed {cfg['seed']}"
+        return (f"batched predator-prey (port of mpe2 simple_tag, paper scenario), {cfg['envs']} worlds, "
+                f"seed {cfg['seed']}")
     return f"mpe2 simple_tag (paper scenario), seed {cfg['seed']}"
 
 
