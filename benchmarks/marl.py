@@ -127,6 +127,24 @@ def smoothed_crossings(runs, thresholds):
     return out
 
 
+# The optimizer's compression settings (added to cocol_dist while this benchmark's first runs were made) at their
+# uncompressed defaults change nothing: re-running a seed-0 run of cocol and of dsgt with them gave the same
+# rewards and bytes bit for bit over 60 iterations. A run directory written before they existed lacks the keys;
+# dropping them at these defaults lets such runs group with newer ones as seeds of one experiment.
+UNCOMPRESSED = {"error_feedback": False, "consensus_step": 1.0}  # and "compression" with every stream "=none"
+
+
+def load(path):
+    run = report.load_run(path)
+    opt = run.config.get("optimizer") or {}
+    if all(tok.endswith("=none") for tok in str(opt.get("compression", "")).split()):
+        opt.pop("compression", None)
+        for key, default in UNCOMPRESSED.items():
+            if opt.get(key, default) == default:
+                opt.pop(key, None)
+    return run
+
+
 def write_markdown(args):
     pictures = os.path.join(args.out, "marl")
     os.makedirs(pictures, exist_ok=True)
@@ -135,7 +153,7 @@ def write_markdown(args):
         for seed in args.seeds:
             path = run_dir(args, alg, seed)
             if finished(path, args):
-                runs.append(report.load_run(path))
+                runs.append(load(path))
                 wall.setdefault(alg, []).append(wall_seconds(path))
     if not runs:
         return
@@ -205,6 +223,9 @@ action covariance 0.5·I, 5 PPO epochs (centralized 10). Decentralized runs: {ba
 **{100 * 4 * steps / 10_000_000:.0f} % of its 10M**. Step sizes are {lr_text}; DSGT α = 1e-2 (actor) and 1e-5
 (critic), K-GT γ = 1e-2. The full budget is `python benchmarks/marl.py --iterations {PAPER_ITERATIONS} --seeds 0 1 2 3 4
 --jobs 16` (one command; --jobs runs 16 at a time on a 16-core machine).
+Some runs were made before the optimizer gained its compression settings and some after; at the
+uncompressed defaults, 60 iterations of cocol and of dsgt (seed 0) re-run with the newer code gave the older
+runs' rewards and bytes bit for bit, so all are plotted as seeds of one experiment.
 
 ## Final reward (mean over the last {TAIL} iterations, as the paper; mean and range over seeds)
 
