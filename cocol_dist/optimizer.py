@@ -76,6 +76,9 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         consensus_step: γ of the error-feedback mixing x_i + γ Σ_j w_ij (x̂_j − x̂_i); default 1 for
             unbiased compressors, and a step that suits the compressor otherwise (docs/algorithms.md).
         compression_seed: seeds the compressors' random choices (every rank must pass the same).
+        buffers: a module (or tensors) whose floating-point buffers (BatchNorm running statistics) are
+            mixed with the round's weights after every round, as one more uncompressed message counted as
+            algorithm traffic; by default buffers stay local (docs/porting.md).
         **hyperparameters: the algorithm's own (e.g. local_steps, mu, rho, rho_scaling, outer_lr).
     """
 
@@ -85,7 +88,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                  network: Optional[Network] = None, tracking_gradient: Optional[str] = None,
                  compression: comp.CompressionSpec = None, error_feedback: Optional[bool] = None,
                  consensus_step: Optional[float] = None, compression_seed: int = 0,
-                 **hyperparameters):
+                 buffers=None, **hyperparameters):
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {sorted(ALGORITHMS)}")
         cls = ALGORITHMS[algorithm]
@@ -125,6 +128,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             raise TypeError(f"tracking_gradient applies to cocol only, not {algorithm!r}")
         self.algorithm: Algorithm = cls(self, **options)
         self.algorithm_name = algorithm
+        self._setup_buffers(buffers)
         self._setup_compression(cls, compression, error_feedback, consensus_step, compression_seed)
         self.round, self.local_step, self.steps, self.gradient_evaluations = 0, 0, 0, 0
         self._closure: Optional[Callable] = None
@@ -147,9 +151,16 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                 raise ValueError("local_steps must be the same in every param group (rounds are global)")
 
     def _flatten_parameters(self) -> None:
-        params = [p for g in self.param_groups for p in g["params"]]
-        if not params:
+        every = [p for g in self.param_groups for p in g["params"]]
+        if not every:
             raise ValueError("DecentralizedOptimizer got no parameters")
+        # As torch.optim: a parameter that takes no gradient is never touched. Frozen ones
+        # (requires_grad=False) stay out of the flat buffer, so they are neither updated nor sent.
+        self._frozen = [p for p in every if not p.requires_grad]
+        params = [p for p in every if p.requires_grad]
+        if not params:
+            raise ValueError(f"DecentralizedOptimizer got {len(every)} parameters, all with requires_grad=False: "
+                             "nothing to train")
         dtype, device = params[0].dtype, params[0].device
         robots = self.world_size if self.stacked else None
         for i, p in enumerate(params):
@@ -170,6 +181,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             for group in self.param_groups:
                 start = offset
                 for p in group["params"]:
+                    if not p.requires_grad:
+                        continue
                     view = self.flat[..., offset:offset + per_robot[k]].view(p.shape)
                     view.copy_(p)
                     p.data = view  # the parameter now lives in the flat buffer
@@ -179,6 +192,39 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self._params = params
         self._pointers = [p.data_ptr() for p in params]
         self._tensor_sizes = tuple(per_robot)
+
+    def _setup_buffers(self, buffers) -> None:
+        if buffers is None:
+            self._buffers, self.flat_buffers = [], None
+            return
+        tensors = list(buffers.buffers()) if isinstance(buffers, torch.nn.Module) else list(buffers)
+        self._buffers = [b for b in tensors if torch.is_tensor(b) and b.is_floating_point()]
+        if not self._buffers:
+            raise ValueError("buffers= has no floating-point buffers to mix (integer counters such as "
+                             "num_batches_tracked stay local)")
+        if self.stacked:
+            raise ValueError("buffers= is for gloo robots; a simulated team's StackedModel has no buffers")
+        dtype, device = self._buffers[0].dtype, self._buffers[0].device
+        if any(b.dtype != dtype or b.device != device for b in self._buffers):
+            raise ValueError("every mixed buffer must share one dtype and device")
+        self.flat_buffers = torch.cat([b.detach().reshape(-1) for b in self._buffers])
+        offset = 0
+        with torch.no_grad():
+            for b in self._buffers:  # re-point, as the parameters: in-place updates land in the flat copy
+                b.data = self.flat_buffers[offset:offset + b.numel()].view(b.shape)
+                offset += b.numel()
+
+    def _mix_buffers(self) -> None:
+        if self.flat_buffers is None:
+            return
+        codec = self._codecs.get(("buffers",))
+        if codec is None:
+            codec = self._codecs[("buffers",)] = MessageCodec(
+                ("buffers",), {"buffers": comp.Identity().bind(self.flat_buffers.dtype, ())},
+                self.flat_buffers.numel(), self.flat_buffers.dtype, [self.rank], settings=self._settings)
+        (mixed,) = self.network.exchange([self.flat_buffers], self.plan(), self.counter, ALGORITHM, self.channel,
+                                         codec=codec).mix()
+        self.flat_buffers.copy_(mixed)
 
     def _setup_compression(self, cls, spec, error_feedback, consensus_step, seed) -> None:
         compressors = comp.resolve(spec, cls.name, cls.streams)
@@ -199,8 +245,9 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.consensus_step, self.compression_seed = float(consensus_step), seed
         streams = " ".join(f"{s}={c.spec}" for s, c in self.compressors.items())
         self.compression = streams
+        mixed = 0 if self.flat_buffers is None else self.flat_buffers.numel()
         self._settings = (f"{cls.name} {streams} ef={int(self.error_feedback)} step={self.consensus_step:g} "
-                          f"seed={seed}")
+                          f"seed={seed} buffers={mixed}")
         self._codecs: Dict[tuple, MessageCodec] = {}
 
     def _codec(self, names: tuple) -> MessageCodec:
@@ -286,6 +333,13 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                 raise RuntimeError(f"rank {self.rank}: parameter {i} (shape {tuple(p.shape)}) no longer lives in "
                                    "the optimizer's flat buffer — was the model moved (.to/.cuda) or p.data "
                                    "replaced after the optimizer was built? Build the optimizer last.")
+        changed = [i for i, p in enumerate(self._params) if not p.requires_grad] + \
+            [i for i, p in enumerate(self._frozen) if p.requires_grad]
+        if changed:
+            raise RuntimeError(f"rank {self.rank}, round {self.round}: {len(changed)} parameter(s) changed "
+                               "requires_grad after the optimizer was built; which parameters travel is fixed "
+                               "at construction: build a new DecentralizedOptimizer (and its state) after "
+                               "freezing or unfreezing")
         grads = [p.grad for p in self._params]
         if all(g is None for g in grads):
             raise RuntimeError(f"rank {self.rank}, round {self.round}: step() found no gradients; "
@@ -317,6 +371,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.steps += 1
         if self.local_step == alg.steps_per_round():
             alg.on_round_end(theta)
+            self._mix_buffers()
             self._check_finite()
             self.round += 1
             self.local_step = 0
@@ -383,7 +438,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             "inner": None if self._inner is None else self._inner.state_dict(),
             "bytes": self.counter.state_dict(),
             "compression": {"settings": self._settings,
-                            "codecs": {",".join(k): c.state_dict() for k, c in self._codecs.items()}},
+                            "codecs": {",".join(k): c.state_dict() for k, c in self._codecs.items()
+                                       if not c.plain}},  # a plain codec has no state
         }
         return state
 

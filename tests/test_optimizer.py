@@ -290,3 +290,85 @@ def test_an_optimizer_before_init_says_to_call_init():
             "except Exception as e:\n    print(type(e).__name__, e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout
     assert "call cocol_dist.init() before building an optimizer" in out
+
+
+def _frozen_and_trainable(rank, n, freeze_midway=False):
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.ReLU(), torch.nn.Linear(3, 1))
+    for p in model[0].parameters():
+        p.requires_grad_(False)
+    frozen = [p.detach().clone() for p in model[0].parameters()]
+    opt = cd.DecentralizedOptimizer(model.parameters(), algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1,
+                                    inner="adamw", inner_options={"weight_decay": 0.1})
+    x = torch.randn(8, 4, generator=torch.Generator().manual_seed(rank))
+    for k in range(5):
+        if freeze_midway and k == 3:
+            model[2].bias.requires_grad_(False)
+        opt.zero_grad()
+        model(x).pow(2).mean().backward()
+        opt.step()
+    return {"unchanged": all(torch.equal(a, b) for a, b in zip(frozen, model[0].parameters())),
+            "stats": opt.stats()}
+
+
+def test_frozen_parameters_are_neither_updated_nor_sent_as_in_torch_optim():
+    # torch.optim's contract, checked on AdamW with weight decay: a parameter without a gradient stays put
+    reference = torch.nn.Linear(4, 3)
+    for p in reference.parameters():
+        p.requires_grad_(False)
+    before = [p.detach().clone() for p in reference.parameters()]
+    head = torch.nn.Parameter(torch.ones(3))
+    adamw = torch.optim.AdamW(list(reference.parameters()) + [head], lr=0.1, weight_decay=0.1)
+    head.sum().backward()
+    adamw.step()
+    assert all(torch.equal(a, b) for a, b in zip(before, reference.parameters()))
+    results = run_group(_frozen_and_trainable, 3)
+    trainable = 3 * 1 + 1  # the second layer; the first (4·3 + 3 entries) is frozen
+    for r in results:
+        assert r["unchanged"]
+        assert r["stats"]["numel"] == trainable
+        assert r["stats"]["payload_bytes_sent"] == 5 * 2 * 8 * ((trainable * 4 + 7) // 8)
+
+
+def test_changing_requires_grad_after_construction_is_a_clear_error():
+    errors = run_group(_frozen_and_trainable, 3, True, comm_timeout=5, expect_failure=True)
+    name, msg = errors[0]
+    assert name == "RuntimeError" and "rank 0, round 3: 1 parameter(s) changed requires_grad" in msg
+
+
+def _batchnorm(rank, n, mix):
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(2, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 1))
+    opt = cd.DecentralizedOptimizer(model.parameters(), algorithm="dsgd", topology=cd.topology.complete(n), lr=0.05,
+                                    buffers=model if mix else None)
+    x = torch.randn(16, 2, generator=torch.Generator().manual_seed(rank)) + 3.0 * rank  # each robot its own data
+    for _ in range(4):
+        opt.zero_grad()
+        model(x).pow(2).mean().backward()
+        opt.step()
+    model.eval()
+    probe = torch.linspace(-1, 1, 10).reshape(5, 2)
+    return {"mean": model[1].running_mean.clone(), "var": model[1].running_var.clone(), "out": model(probe).detach(),
+            "batches": int(model[1].num_batches_tracked), "stats": opt.stats()}
+
+
+def test_batchnorm_statistics_are_mixed_with_buffers_and_stay_local_without():
+    local = run_group(_batchnorm, 3, False)
+    mixed = run_group(_batchnorm, 3, True)
+    # without buffers=: identical weights (complete graph, exact average) but different running means
+    assert not torch.allclose(local[0]["mean"], local[2]["mean"], atol=0.1)
+    # with buffers=model: every robot holds the same statistics, hence the same eval-mode predictions
+    for r in mixed[1:]:
+        assert torch.equal(r["mean"], mixed[0]["mean"]) and torch.equal(r["var"], mixed[0]["var"])
+        assert torch.allclose(r["out"], mixed[0]["out"], atol=1e-6)
+        assert r["batches"] == 4  # integer counters stay local
+    # the statistics travel as algorithm traffic: 8 floats (mean and var of 4 features) per round and neighbour
+    extra = mixed[0]["stats"]["bytes_sent"] - local[0]["stats"]["bytes_sent"]
+    assert extra == 4 * 2 * (8 * 4 + 48)
+
+
+def test_buffers_without_floating_point_tensors_are_refused():
+    theta = torch.nn.Parameter(torch.zeros(2, 3))
+    with pytest.raises(ValueError, match="no floating-point buffers"):
+        cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(2), lr=0.1,
+                                  network=cd.SimNetwork(2), buffers=[torch.zeros(3, dtype=torch.long)])
