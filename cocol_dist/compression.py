@@ -33,6 +33,7 @@ import dataclasses
 import math
 from typing import Dict, Mapping, Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
 
 SPEC_FORMS = ("none", "fp16", "bf16", "qsgd:BITS[:BUCKET|vector|tensor]", "topk:FRACTION", "randk:FRACTION",
@@ -49,23 +50,15 @@ class CompressionError(ValueError):
 # -- bit packing ------------------------------------------------------------------------------------
 def pack_bits(codes: torch.Tensor, bits: int) -> torch.Tensor:
     """Pack non-negative integers < 2**bits, `bits` each, little-endian, into ⌈n·bits/8⌉ bytes."""
-    n = codes.numel()
-    shifts = torch.arange(bits, dtype=torch.int64)
-    flat = ((codes.reshape(-1, 1).to(torch.int64) >> shifts) & 1).reshape(-1)
-    pad = (-flat.numel()) % 8
-    if pad:
-        flat = torch.cat([flat, flat.new_zeros(pad)])
-    weights = torch.tensor([1, 2, 4, 8, 16, 32, 64, 128], dtype=torch.int64)
-    out = (flat.reshape(-1, 8) * weights).sum(1).to(torch.uint8)
-    assert out.numel() == packed_bytes(n, bits)
-    return out
+    c = codes.reshape(-1).to(torch.int64).numpy()
+    matrix = ((c[:, None] >> np.arange(bits, dtype=np.int64)) & 1).astype(np.uint8)
+    return torch.from_numpy(np.packbits(matrix.reshape(-1), bitorder="little"))
 
 
 def unpack_bits(buf: torch.Tensor, n: int, bits: int) -> torch.Tensor:
     """Inverse of `pack_bits`: the first n integers of `bits` bits each (int64)."""
-    shifts = torch.arange(8, dtype=torch.int64)
-    flat = ((buf.to(torch.int64).reshape(-1, 1) >> shifts) & 1).reshape(-1)[:n * bits]
-    return (flat.reshape(n, bits) << torch.arange(bits, dtype=torch.int64)).sum(1)
+    flat = np.unpackbits(buf.contiguous().numpy(), count=n * bits, bitorder="little").reshape(n, bits)
+    return torch.from_numpy(flat.astype(np.int64) @ (np.int64(1) << np.arange(bits, dtype=np.int64)))
 
 
 def packed_bytes(n: int, bits: int) -> int:
