@@ -72,7 +72,8 @@ def report(args, done):
     lines = []
     cores = psutil.cpu_count()
     lines += ["# Compressed messages: MNIST, 10 robots on a ring, one class each", "",
-              f"Produced by `python benchmarks/compression.py {shlex.join(args.argv)}`".replace(" `", "`"),
+              (f"Produced by {args.produced_by}" if args.produced_by else
+               f"Produced by `python benchmarks/compression.py {shlex.join(args.argv)}`".replace(" `", "`")),
               f"on {cores} CPU cores ({platform.machine()}), simulated network (the same code and byte "
               "accounting as gloo).", "",
               f"**Data:** the 10k MNIST test set in `../shared/data/mnist` (offline), split 8333 train / 1667 "
@@ -119,6 +120,8 @@ def report(args, done):
               "reach it. The paper's own threshold is 95 % on the full 60k MNIST (Table I); on the 10k set "
               "used here 95 % is near the ceiling of a 600-round budget, hence 90 and 93 % beside it.", ""]
     finals = {(a, s, seed): load(p)[-1]["accuracy_mean"] for (a, s, seed), p in done.items()}
+    args.ratios = {k: load(p)[-1]["uncompressed_bytes"] / load(p)[-1]["bytes"] for k, p in done.items()
+                   if load(p)[-1]["bytes"]}
     for alg, base in (("cocol", "none"), ("dinno", "none")):
         ref = table.get((alg, base, "final"))
         if not ref:
@@ -140,6 +143,13 @@ def report(args, done):
                          + (f"bytes to 93 %: {frac:.3f} of {base}'s (1/{1 / frac:.1f})" if frac else
                             "does not reach 93 % within the budget in any seed" if not mb93 else
                             f"{base} does not reach 93 %"))
+    lines += ["", "## Reading", ""] + verdicts(table, finals, args) + [
+        "", "Why top-k and rand-k lag: CoCoL's local steps are Adam steps, which move every coordinate by about "
+        "lr each step, so the public copies of θ̂ and y trail by many rounds when a message carries a few "
+        "percent of the coordinates; sign and QSGD carry every coordinate coarsely and keep up. DiNNO's dual "
+        "ascent amplifies the copies' lag (its least-squares test diverges with top-10 % at γ = 1), which is "
+        "why its aggressive settings fall behind. `paper` runs without error feedback, as the reference did: "
+        "the quantization noise of the trackers is never corrected and accumulates."]
     plot = plot_curves(args, done)
     if plot:
         lines += ["", f"![accuracy against MB]({os.path.relpath(plot, os.path.dirname(args.page))})"]
@@ -151,6 +161,38 @@ def report(args, done):
     with open(args.page, "w") as f:
         f.write("\n".join(lines))
     print(f"wrote {args.page}")
+
+
+def verdicts(table, finals, args):
+    """The issue's targets, computed from the table (nothing here is typed in by hand)."""
+    out = []
+
+    def loss(alg, spec):
+        pairs = [(finals[(alg, "none", sd)], finals[(alg, spec, sd)]) for sd in args.seeds
+                 if (alg, "none", sd) in finals and (alg, spec, sd) in finals]
+        return 100 * sum(b - c for b, c in pairs) / len(pairs) if pairs else None
+
+    ref = table.get(("cocol", "none", 0.93)) or []
+    full = [s for s in args.compressors if s != "none" and len(table.get(("cocol", s, 0.93)) or []) == len(args.seeds)]
+    if ref and full:
+        best = min(full, key=lambda s: sum(table[("cocol", s, 0.93)]) / len(table[("cocol", s, 0.93)]))
+        frac = (sum(table[("cocol", best, 0.93)]) / len(table[("cocol", best, 0.93)])) / (sum(ref) / len(ref))
+        drop = loss("cocol", best)
+        out.append(f"- CoCoL: the fewest bytes to 93 % (every seed) take `{best}`: 1/{1 / frac:.1f} of uncompressed "
+                   f"CoCoL's ({'meets' if frac <= 1 / 16 else 'misses'} the 1/16 target), losing {drop:.2f} points "
+                   f"of final accuracy ({'within' if drop <= 0.5 else 'above'} the 0.5 target).")
+    good = [s for s in args.compressors if s != "none" and (loss("dinno", s) or 1.0) <= 0.5]
+    ratios = {}
+    for spec in good:
+        ratio_rows = [r for (a, sp, sd), r in args.ratios.items() if a == "dinno" and sp == spec]
+        if ratio_rows:
+            ratios[spec] = sum(ratio_rows) / len(ratio_rows)
+    if ratios:
+        spec = max(ratios, key=ratios.get)
+        out.append(f"- DiNNO: the most compressed setting within 0.5 points of uncompressed DiNNO's final accuracy "
+                   f"is `{spec}`, {ratios[spec]:.1f}× fewer bytes a message "
+                   f"({'meets' if ratios[spec] >= 7 else 'misses'} the 7× target).")
+    return out or ["- not enough finished runs for the targets yet."]
 
 
 def plot_curves(args, done):
@@ -201,6 +243,8 @@ def main(argv=None):
     ap.add_argument("--runs", default=os.path.join(ROOT, "runs", "compression"))
     ap.add_argument("--page", default=os.path.join(ROOT, "docs", "results", "compression.md"))
     ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--produced-by", default=None,
+                    help="the page's first line when the runs came from several invocations (markdown)")
     args = ap.parse_args(argv)
     args.argv = sys.argv[1:] if argv is None else argv
     env = dict(os.environ, OMP_NUM_THREADS="1")
