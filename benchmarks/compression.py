@@ -208,7 +208,8 @@ def plot_curves(args, done):
     fig, axes = plt.subplots(1, len(algs), figsize=(5 * len(algs), 4), squeeze=False)
     for ax, alg in zip(axes[0], algs):
         for spec in args.compressors:
-            runs = [load(p) for (a, s, _), p in sorted(done.items()) if a == alg and s == spec]
+            runs = [[r for r in load(p) if r["bytes"] > 0] for (a, s, _), p in sorted(done.items())
+                    if a == alg and s == spec]  # round 0 sent nothing: no place on a log axis
             if not runs:
                 continue
             n = min(len(r) for r in runs)
