@@ -141,6 +141,7 @@ PROBE = r'''
 import json, sys, time, tempfile, os
 import torch
 torch.set_num_threads(1)
+import cocol_dist
 from cocol_dist.runner import Session, build_parser
 from cocol_dist.tasks.mapping import MappingTask
 argv = json.loads(sys.argv[1])
@@ -160,19 +161,25 @@ t0 = time.perf_counter()
 session.evaluate()
 evaluate = time.perf_counter() - t0
 print("PROBE " + json.dumps({"setup_s": setup, "train_round_s": train, "evaluate_s": evaluate,
-                             "gradients_per_round": session.gradients / (rounds + 1)}), flush=True)
+                             "gradients_per_round": session.gradients / (rounds + 1),
+                             "code": os.path.dirname(os.path.dirname(os.path.abspath(cocol_dist.__file__)))}),
+      flush=True)
 '''
 
 
 def probe(tree: str, argv: list, env: dict, rounds: int = 3) -> dict:
     """Setup, training-round and evaluation seconds of examples/mapping.py's code in `tree` (a checkout)."""
     env = dict(env, PYTHONPATH=tree, PROBE_ROUNDS=str(rounds))
-    result = subprocess.run([sys.executable, "-c", PROBE, json.dumps(argv)], cwd=ROOT, env=env,
+    # run in the tree: `python -c` puts the working directory first on sys.path
+    result = subprocess.run([sys.executable, "-c", PROBE, json.dumps(argv)], cwd=tree, env=env,
                             capture_output=True, text=True)
     lines = [line for line in result.stdout.splitlines() if line.startswith("PROBE ")]
     if result.returncode or not lines:
         raise RuntimeError(f"speed probe in {tree} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
-    return json.loads(lines[-1][6:])
+    out = json.loads(lines[-1][6:])
+    if os.path.realpath(out["code"]) != os.path.realpath(tree):
+        raise RuntimeError(f"speed probe for {tree} imported cocol_dist from {out['code']}")
+    return out
 
 
 def components(args) -> dict:
@@ -267,9 +274,10 @@ def speed(args):
     try:
         archive = subprocess.run(["git", "archive", args.baseline], cwd=ROOT, check=True, capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", tree], input=archive, check=True)
+        data = os.path.realpath(os.path.join(ROOT, DATA))  # the baseline runs from its own directory
         base = ["--algorithm", "cocol", "--backend", "sim", "--robots", "7", "--rounds", "10", "--threads", "1",
-                "--no-progress", "--floorplan", os.path.join(DATA, "floor_img.png"), "--trajectories",
-                os.path.join(DATA, PATHS["low"]), "--batch-size", str(args.batch_size), "--window", "400",
+                "--no-progress", "--floorplan", os.path.join(data, "floor_img.png"), "--trajectories",
+                os.path.join(data, PATHS["low"]), "--batch-size", str(args.batch_size), "--window", "400",
                 "--val-scans", "500"]
         cache = tempfile.mkdtemp(prefix="mapping-scans-")
         now = base + ["--scan-cache", cache]
@@ -475,6 +483,13 @@ def write_markdown(args):
         paper = PAPER.get(label)
         table.append(f"| {label} | {seeds} | " + " | ".join(cells) + " | "
                      + (" / ".join(f"{v:g}" for v in paper) if paper else "–") + " |")
+    cells = []
+    for metric in ("val_loss", "mse", "ssim"):
+        for scenario in SCENARIOS:
+            values = [(25 if metric == "val_loss" else 1) * r.rows[0][f"{metric}_mean"]
+                      for (sc, _, _), r in done.items() if sc == scenario and r.rows and r.rows[0]["round"] == 0]
+            cells.append(_mean_range(values, "{:.2f}" if metric == "val_loss" else "{:.3f}"))
+    table.append("| untrained (round 0, every run) | – | " + " | ".join(cells) + " | – |")
     sections = []
     for scenario in SCENARIOS:
         runs = [(label, seed, done[(scenario, label, seed)]) for label in RUNS for seed in args.seeds
@@ -586,6 +601,14 @@ column: its Table II, val loss low / high, MSE low / high, SSIM low / high, afte
 | run | seeds | val loss low | val loss high | MSE low | MSE high | SSIM low | SSIM high | paper (4000 rounds) |
 |---|---:|---:|---:|---:|---:|---:|---:|---|
 {chr(10).join(table)}
+
+**Reading the table.** After this fraction every run is at the start of training. The validation loss
+ranks the runs: CoCoL (the text's setting), DiNNO and the centralized model have lowered it most, K-GT
+less, while CoCoL with the code's setting (plain SGD, T = 1) and DSGT are barely below the untrained model's
+values (steps of lr 1e-3 barely move the map in so few rounds; the paper's Table II also has DSGT and K-GT
+far behind after 4000). SSIM does not follow the loss yet: a model that has just learnt that most of the
+plan is free predicts a bright, almost uniform map, whose SSIM against the plan is below that of the
+untrained grey one; the paper's ordering by SSIM can only show after many more rounds.
 
 **Differences from the paper that remain.** (1) The budget: {100 * fraction:.2g} % of its rounds (above). (2)
 Motion is tied to rounds (10 poses per round, a sliding window), not to batches drawn (the paper's tumbling
