@@ -300,7 +300,7 @@ def speed(args):
     result = {"baseline": args.baseline, "before": before, "after_first_run": first, "after": after,
               "components": parts, "scaling": grows, "cpus": os.cpu_count(), "machine": platform.machine(),
               "load_average": os.getloadavg(), "date": time.strftime("%Y-%m-%d"), "repeats": args.repeats,
-              "command": f"python benchmarks/mapping.py --speed --baseline {args.baseline}"}
+              "command": "python benchmarks/mapping.py " + " ".join(sys.argv[1:])}
     os.makedirs(os.path.join(args.out, "mapping"), exist_ok=True)
     with open(os.path.join(args.out, "mapping", "speed.json"), "w") as f:
         json.dump(result, f, indent=1)
