@@ -29,6 +29,7 @@ THRESHOLDS = [0.85, 0.90, 0.93]  # mean validation accuracy; the offline 10k dat
 
 
 def commands(rounds, seed, runs_dir, data_dir):
+    runs_dir = os.path.relpath(runs_dir, ROOT)  # jobs run from the checkout: pages quote paths a reader can use
     common = ["examples/mnist.py", "--rounds", str(rounds), "--seed", str(seed), "--topology", "ring",
               "--split", "one-class", "--no-progress"] + (["--data-dir", data_dir] if data_dir else [])
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "10"]

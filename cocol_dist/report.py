@@ -681,7 +681,8 @@ def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
         c, last = run.config, run.rows[-1]
         lines.append("| " + " | ".join(_md_cell(v) for v in (
             label, c.get("algorithm", "-"), c.get("task", "-"), c.get("robots", "-"), c.get(SEED_KEY, "-"),
-            len(run.rows), last.get("round", "-"), _fmt_mb(_num(last.get("bytes", 0)) / 1e6), run.path)) + " |")
+            len(run.rows), last.get("round", "-"), _fmt_mb(_num(last.get("bytes", 0)) / 1e6),
+            _shown_path(run.path))) + " |")
     lines += ["", f"## Rounds and bandwidth to reach {primary} thresholds", "", explanation, "", table.rstrip(), ""]
     for m in metrics:
         lines += [f"## {m}", ""]
@@ -691,3 +692,9 @@ def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
     summary.write_text("\n".join(lines), encoding="utf-8")
     written["summary"] = summary
     return written
+
+
+def _shown_path(path) -> str:
+    """A run's path as a reader can use it: relative to the working directory when it lies below it."""
+    rel = os.path.relpath(str(path))
+    return str(path) if rel.startswith("..") else rel
