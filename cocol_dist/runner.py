@@ -7,9 +7,11 @@ Run directory (`--out DIR`):
     models/robot{i}.pt each robot's final model state_dict
 
 Log row: round, steps and gradient_evaluations (per robot), bytes / payload_bytes / monitor_bytes
-(cumulative, summed over all robots), wall_time, consensus_error, robots{metric: [per robot]} and
-<metric>_mean / _min / _max. Evaluation happens before the round with that number runs (as in the
-paper's code), plus once after the last round.
+(cumulative, summed over all robots), wall_time (at the evaluation's start), evaluation_seconds,
+training_time (= wall_time − evaluation_seconds), compute_seconds and communication_seconds (per
+robot, team mean), with a link model (--backend sim) simulated_time and simulated_times (cocol_dist.timing),
+consensus_error, robots{metric: [per robot]} and <metric>_mean / _min / _max. Evaluation happens
+before the round with that number runs (as in the paper's code), plus once after the last round.
 
 consensus_error = sqrt(mean_i ‖θᵢ − θ̄‖²) / ‖θ̄‖: the robots' RMS distance to their average, relative to
 the average's norm (0 when every robot holds the same model).
@@ -30,11 +32,12 @@ from typing import Callable, Dict, List, Optional, Tuple
 import numpy as np
 import torch
 
-from . import runtime, topology as topo
+from . import links, runtime, topology as topo
 from .algorithms import ALGORITHMS
 from .optimizer import DecentralizedOptimizer
 from .compression import CompressionError, check_spec
 from .simnet import SimNetwork
+from .timing import RunTimer
 
 CENTRALIZED = "centralized"
 TOPOLOGIES = ("ring", "complete", "random")
@@ -231,8 +234,37 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
                         "compressors except paper)")
     c.add_argument("--consensus-step", type=float, default=None,
                    help="error feedback's mixing step γ in (0, 1] (default: one suited to the compressor)")
+    k = p.add_argument_group("link model (--backend sim: what the run would take over a real radio link; "
+                             "docs/results/weak_links.md)")
+    k.add_argument("--link-rate", nargs="+", default=None, metavar="RATE",
+                   help="bit rate of every link, as tc writes it (1mbit, 500kbit, 10mbit; decimal). Several "
+                        "rates price the same run on each: the first is simulated_time, all are in "
+                        "simulated_times. Default: no link model")
+    k.add_argument("--link-delay", default=None, metavar="DELAY",
+                   help="one-way delay of every link (20ms, 0.1s); paid once per exchange. Default: 0")
+    k.add_argument("--link-medium", default=None, choices=list(links.MEDIA),
+                   help="unicast: a robot sends to its neighbours one after another; broadcast: one "
+                        "transmission reaches them all. Default: unicast")
+    k.add_argument("--link-overhead", type=float, default=None,
+                   help="framing added on the air per counted byte, as a fraction (TCP/IP over Ethernet: "
+                        "0.046). Default: 0")
+    k.add_argument("--link-file", default=None, metavar="JSON",
+                   help="per-edge rates, delays and shared transmitters (format: cocol_dist.links."
+                        "LinkModel.from_file); the flags above override its defaults")
+    k.add_argument("--compute-time", type=float, default=None, metavar="SECONDS",
+                   help="seconds of local work per robot and round on the robots' own hardware (default: "
+                        "measured here, the team's local-step time divided by the robots)")
     task.add_arguments(p.add_argument_group(f"{task.name}"))
     return p
+
+
+_LINK_FLAGS = ("link_rate", "link_delay", "link_medium", "link_overhead", "link_file", "compute_time")
+
+
+def link_models(args: argparse.Namespace) -> List[links.LinkModel]:
+    """The link models the flags ask for (links.LinkError on a bad value)."""
+    return links.models_from_flags(args.link_rate, args.link_delay, args.link_medium, args.link_overhead,
+                                   args.link_file)
 
 
 _COMPRESSION_FLAGS = ("compression", "error_feedback", "consensus_step")  # every decentralized algorithm
@@ -318,6 +350,19 @@ def check_flags(task: Task, args: argparse.Namespace) -> List[str]:
         if centralized and n != 1:
             raise SystemExit(f"error: --algorithm centralized runs as one process (got {n}); start it "
                              "with python, not torchrun")
+    given = [f"--{k.replace('_', '-')}" for k in _LINK_FLAGS if getattr(args, k) is not None]
+    if given and (args.backend == "gloo" or centralized):
+        raise SystemExit(f"error: {', '.join(given)}: the link model prices a simulated team (--backend sim); "
+                         "a gloo team runs over its real links (shape them with tc: benchmarks/weak_links.py)")
+    if given and not (args.link_rate or args.link_file):
+        raise SystemExit(f"error: {', '.join(given)} without a link: give --link-rate RATE or --link-file JSON")
+    if args.compute_time is not None and not (args.compute_time >= 0 and math.isfinite(args.compute_time)):
+        raise SystemExit(f"error: --compute-time must be >= 0 seconds, got {args.compute_time:g}")
+    try:
+        for model in link_models(args):
+            model.check_robots(n)
+    except links.LinkError as exc:
+        raise SystemExit(f"error: {exc}") from None
     opt_cfg = optimizer_config(task, args)
     lr_final = opt_cfg.get("lr_final")
     if lr_final is not None and not lr_final > 0:
@@ -528,6 +573,9 @@ class Session:
         self.checkpoints = Checkpoints(self.out_dir, "team" if self.simulated else f"robot{self.rank}")
         self.round = self.steps = self.gradients = 0
         self.elapsed_before = 0.0
+        self.timer = RunTimer(self.n if self.simulated else 1, link_models(args), args.compute_time)
+        if self.timer.clocks:
+            self.cfg["links"] = [clock.model.describe() for clock in self.timer.clocks.values()]
         resume_offset = self._together(self._resume) if args.resume else None
         self.log: Optional[RunLog] = None  # rank 0 writes the log and shows the progress
         self.progress: Optional[Progress] = None
@@ -631,7 +679,7 @@ class Session:
                 "model": self.model.state_dict(), "optimizer": self.opt.state_dict(),
                 "schedule": self.schedule.state_dict(),
                 "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()},
-                "task": self.robot.state() if self.robot.state else None,
+                "task": self.robot.state() if self.robot.state else None, "timer": self.timer.state_dict(),
                 "log_offset": self.log.position() if self.log is not None else None}
 
     def _save_checkpoint(self) -> None:
@@ -659,12 +707,19 @@ class Session:
         if self.robot.load_state and state["task"] is not None:
             self.robot.load_state(state["task"])
         self.round, self.steps, self.gradients = state["round"], state["steps"], state["gradients"]
+        if "timer" in state:  # checkpoints before the timer existed resume with the time counters at 0
+            self.timer.load_state_dict(state["timer"])
         self.elapsed_before = state["elapsed"]
         return state["log_offset"]
 
     # -- evaluation and training --------------------------------------------------------------------
     def evaluate(self) -> bool:
         """Log one row (rank 0); True when --stop-at is reached (the same answer on every rank)."""
+        wall_time = time.perf_counter() - self.start  # before this evaluation: its cost is not training
+        with self.timer.evaluating():
+            return self._evaluate(wall_time)
+
+    def _evaluate(self, wall_time: float) -> bool:
         task, opt = self.task, self.opt
         self.model.eval()
         with torch.no_grad():
@@ -674,23 +729,27 @@ class Session:
         traffic: List[Tuple[int, ...]]
         if self.centralized:
             rows, vectors, traffic = [{m: r[m] for m in task.metrics} for r in local_rows], None, [(0, 0, 0)]
+            robot_seconds = {"communication_seconds": 0.0}
         else:
             names = list(task.metrics)
-            local = torch.tensor([[row[m] for m in names] + list(t) for row, t in
+            # per robot: its metrics, its seconds of compute and of communication, its traffic
+            seconds = [self.timer.compute_seconds, opt.stats()["communication_seconds"] / len(local_rows)]
+            local = torch.tensor([[row[m] for m in names] + seconds + list(t) for row, t in
                                   zip(local_rows, opt.local_traffic())], dtype=torch.float64)
             gathered = opt.gather(local if self.simulated else local[0])
             vectors = opt.gather(opt.flat.detach())
             if gathered is None:
                 return bool(runtime.broadcast_int(0))
             rows = [dict(zip(names, g[:len(names)].tolist())) for g in gathered]
-            traffic = [tuple(int(x) for x in g[len(names):].tolist()) for g in gathered]
+            robot_seconds = {"compute_seconds": sum(float(g[len(names)]) for g in gathered) / len(gathered),
+                             "communication_seconds": sum(float(g[len(names) + 1]) for g in gathered) / len(gathered)}
+            traffic = [tuple(int(x) for x in g[len(names) + 2:].tolist()) for g in gathered]
         sent, raw = sum(t[0] for t in traffic), sum(t[3] if len(t) > 3 else t[0] for t in traffic)
         row = {"round": self.round, "steps": self.steps, "gradient_evaluations": self.gradients,
                "bytes": sum(t[0] for t in traffic), "payload_bytes": sum(t[1] for t in traffic),
                "monitor_bytes": sum(t[2] for t in traffic),
                "uncompressed_bytes": raw, "compression_ratio": raw / sent if sent else 1.0,
-               "wall_time": time.perf_counter() - self.start,
-               "communication_seconds": 0.0 if self.centralized else opt.stats()["communication_seconds"],
+               **self.timer.fields(wall_time, robot_seconds),
                "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
         if self.robot.log_fields is not None:
             row.update(self.robot.log_fields())
@@ -717,13 +776,14 @@ class Session:
         """One communication round: the algorithm's local steps (centralized: its `local_steps`, default 1)."""
         if self.robot.begin_round is not None:
             self.robot.begin_round(self.round)
-        while True:
-            self.opt.step(self.closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
-            self.steps += 1
-            self.gradients = self.steps if self.centralized else self.opt.gradient_evaluations
-            if (self.centralized and self.steps % self.centralized_steps == 0) or (
-                    not self.centralized and self.opt.round_completed):
-                break
+        with self.timer.training_round(self.opt):
+            while True:
+                self.opt.step(self.closure)  # the closure draws the next minibatch; CoCoL's fresh mode calls it again
+                self.steps += 1
+                self.gradients = self.steps if self.centralized else self.opt.gradient_evaluations
+                if (self.centralized and self.steps % self.centralized_steps == 0) or (
+                        not self.centralized and self.opt.round_completed):
+                    break
         if self.robot.end_round is not None:
             self.robot.end_round(self.round)
         self.round += 1

@@ -14,11 +14,12 @@ import torch
 import cocol_dist as cd
 from cocol_dist import runner
 from cocol_dist.tasks.mnist import MNISTTask
+from cocol_dist.timing import TIME_FIELDS
 from harness import run_group
 from synthetic import write_mnist_test_set
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-VOLATILE = ("wall_time", "communication_seconds")
+VOLATILE = TIME_FIELDS  # measured with a clock
 
 
 @pytest.fixture(scope="module")
