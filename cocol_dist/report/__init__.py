@@ -1,5 +1,5 @@
-"""Plots and tables from training runs: metric vs rounds, bandwidth and environment steps, rounds/MB to reach
-thresholds, with runs that differ only by seed drawn as one line (mean over seeds, band min..max over seeds).
+"""Plots and tables from training runs: metric vs rounds, bandwidth, environment steps and time, rounds/MB/seconds
+to reach thresholds, with runs that differ only by seed drawn as one line (mean over seeds, band min..max over seeds).
 
 A run is a directory written by the training runner, holding
 
@@ -12,6 +12,13 @@ A run is a directory written by the training runner, holding
 
 Reinforcement-learning runs also log ``env_steps`` (cumulative environment steps) in each row; report() then
 adds a plot against it and an env-steps column to the threshold table.
+
+Time: rows log ``wall_time`` (seconds since the start), and newer runs also ``evaluation_seconds``,
+``compute_seconds``, ``communication_seconds`` (cumulative), ``training_time`` (wall_time less
+evaluation_seconds) and, on the simulated network with a link model, ``simulated_time`` (what a real team on that
+link would have needed). ``x="time"`` reads, per run, simulated_time where it has it, else training_time, else
+wall_time (Run.time_axis); the clocks can also be named. report() adds a plot against time and a
+seconds-to-threshold column when the runs log a clock.
 
 Seeds: runs with the same label whose configs differ only by ``seed`` (and bookkeeping such as ``out``, the
 seeded graph and data descriptions; see group_runs) form a *group*. With ``band="auto"`` (the default) a group
@@ -31,7 +38,7 @@ Plots need matplotlib (drawn on the Agg canvas, so no display and no global back
 """
 from __future__ import annotations
 
-from .axes import X_AXES
+from .axes import TIME_AXES, X_AXES
 from .build import report
 from .errors import ReportError, ReportWarning
 from .plots import plot_metric
@@ -41,4 +48,4 @@ from .tables import default_thresholds, markdown_table, threshold_table
 
 __all__ = ["Run", "ReportError", "ReportWarning", "load_run", "plot_metric", "threshold_table", "markdown_table",
            "default_thresholds", "default_higher_is_better", "metrics_of", "report", "group_runs", "group_series",
-           "BANDS", "X_AXES", "CONFIG", "LOG"]
+           "BANDS", "X_AXES", "TIME_AXES", "CONFIG", "LOG"]

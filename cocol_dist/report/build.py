@@ -10,7 +10,12 @@ from .plots import plot_metric
 from .runs import LOG, SEED_KEY, PathLike, _as_runs, _check_metric, _labels, _metric_name, _num, \
     default_higher_is_better, group_runs, metrics_of
 from .series import _check_band
-from .tables import _fmt_mb, _has_env_steps, _md_cell, default_thresholds, markdown_table
+from .tables import _fmt_mb, _has_env_steps, _has_time, _md_cell, default_thresholds, markdown_table
+
+# How the threshold explanation names each clock that x="time" can resolve to (axes.TIME_AXES).
+CLOCKS = {"simulated_time": "simulated_time, the time a real team on the run's modelled link would have needed",
+          "training_time": "training_time, the run's wall-clock time less the time spent evaluating",
+          "wall_time": "wall_time, the run's wall-clock time, evaluations included"}
 
 
 def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
@@ -19,8 +24,10 @@ def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
     """Write plots and tables for the runs into out_dir and return {name: path} of what was written.
 
     For each metric (default: every metric logged by the first run): ``<metric>_vs_rounds.png``,
-    ``<metric>_vs_bytes.png`` and, when the runs log ``env_steps``, ``<metric>_vs_env_steps.png``. For the
-    primary metric (the first one): ``thresholds.md`` with rounds and MB (and env steps) to reach each threshold
+    ``<metric>_vs_bytes.png``, when the runs log ``env_steps`` ``<metric>_vs_env_steps.png``, and when they log
+    a clock ``<metric>_vs_time.png`` (x="time": simulated_time, else training_time, else wall_time, per run).
+    For the primary metric (the first one): ``thresholds.md`` with rounds and MB (and env steps and seconds) to
+    reach each threshold
     (default: see default_thresholds; higher_is_better default: see default_higher_is_better). ``summary.md``
     links it all together (relative links, renders as a report). band ("auto", "seeds" or "robots") is passed
     to plot_metric and threshold_table: by default runs that differ only by seed are combined.
@@ -38,6 +45,8 @@ def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
     axes = [("round", "rounds", "rounds"), ("bytes", "bytes", "bandwidth")]
     if _has_env_steps(runs):
         axes.append(("env_steps", "env_steps", "environment steps"))
+    if _has_time(runs):
+        axes.append(("time", "time", "time"))
     written: Dict[str, Path] = {}
     for m in metrics:
         for x, suffix, _ in axes:
@@ -58,12 +67,16 @@ def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
                    f"({'higher' if hib else 'lower'} is better; thresholds {how}), and the cumulative bandwidth of "
                    f"all robots at that evaluation in MB (10^6 bytes)"
                    + (" and the environment steps" if _has_env_steps(runs) else "")
+                   + (f", and the seconds since the start at that evaluation ({_clocks(runs)})" if _has_time(runs)
+                      else "")
                    + ". \"never\": not reached in the logged rounds.")
     if band != "robots" and any(len(members) > 1 for _, members in group_runs(runs)):
         explanation += (" For runs that differ only by seed (n seeds): the first value, on each axis separately, "
                         "at which the mean over seeds reaches the threshold (seeds interpolated onto a common grid "
                         "where their x values differ; \"n/a\": not reached within the range all seeds "
-                        "cover), and \"k/n\": how many seeds reached it on their own.")
+                        "cover), and \"k/n\": how many seeds reached it on their own."
+                        + (" Seconds of a group: the mean over the seeds that reached the threshold of each one's "
+                           "own seconds, with their min–max in parentheses." if _has_time(runs) else ""))
     thresholds_md = out_dir / "thresholds.md"
     thresholds_md.write_text(f"# Rounds and bandwidth to reach {primary} thresholds\n\n{explanation}\n\n{table}",
                              encoding="utf-8")
@@ -86,6 +99,12 @@ def report(run_dirs, out_dir: PathLike, metrics: Optional[Sequence[str]] = None,
     summary.write_text("\n".join(lines), encoding="utf-8")
     written["summary"] = summary
     return written
+
+
+def _clocks(runs) -> str:
+    """Which clock the seconds come from, for each clock some run uses."""
+    used = {r.time_axis for r in runs}
+    return "; ".join(text for key, text in CLOCKS.items() if key in used)
 
 
 def _shown_path(path) -> str:

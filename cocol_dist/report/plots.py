@@ -7,9 +7,9 @@ from typing import Optional
 
 import numpy as np
 
-from .axes import X_AXES, _check_x
+from .axes import TIME, TIME_AXES, TIME_KINDS, _check_x, axis_label
 from .errors import ReportError
-from .runs import PathLike, _as_runs, _check_metric, _metric_name
+from .runs import PathLike, _as_runs, _check_metric, _check_x_logged, _metric_name
 from .series import _check_band, _lines
 
 
@@ -24,7 +24,6 @@ def _figure():
     return fig
 
 
-
 def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.png", title: Optional[str] = None,
                 log_x: Optional[bool] = None, band: str = "auto") -> Path:
     """Plot ``metric`` against ``x``: per run, the mean over robots as a line and min..max over robots as a band;
@@ -37,7 +36,10 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
     its band over robots, labels made unique by directory name. The title says which band is drawn.
 
     x is "round", "bytes" (shown in MB = bytes / 1e6, the cumulative traffic of all robots),
-    "gradient_evaluations", "steps" or "env_steps". On the bytes plot a centralized run or group (config
+    "gradient_evaluations", "steps", "env_steps", "simulated_time", "training_time", "wall_time" (seconds), or
+    "time": each run's Run.time_axis (simulated_time, else training_time, else wall_time); the axis label names
+    the clock, and where the runs' clocks differ it lists them and every legend entry names its own. A ReportError
+    when no run logs x. On the bytes plot a centralized run or group (config
     algorithm "centralized", bytes 0 throughout) is a horizontal dashed reference line at its final mean.
     log_x=None: a log x axis for bytes when the positive values span at least two decades, linear otherwise;
     on a log axis rows with x <= 0 are left out. Each line keeps its colour (its position among the runs, or
@@ -48,6 +50,7 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
     runs = _as_runs(runs)
     metric = _metric_name(metric)
     _check_metric(runs, metric)
+    _check_x_logged(runs, x)
     scale = 1e-6 if x == "bytes" else 1.0
     lines = _lines(runs, metric, x, band)
 
@@ -59,8 +62,9 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
 
     fig = _figure()
     ax = fig.add_subplot(1, 1, 1)
-    for line in lines:
-        color, label = f"C{line['index'] % 10}", line["label"]
+    x_label, legends = _x_label_and_legends(lines, x)
+    for line, label in zip(lines, legends):
+        color = f"C{line['index'] % 10}"
         xs, mean, lo, hi = line["xs"] * scale, line["mean"], line["lo"], line["hi"]
         if reference(line):
             finite = mean[~np.isnan(mean)]
@@ -77,7 +81,7 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
                             alpha=0.2, linewidth=0)
     if log_x:
         ax.set_xscale("log")
-    ax.set_xlabel(X_AXES[x])
+    ax.set_xlabel(x_label)
     ax.set_ylabel(metric)
     if title is None:
         tasks = {str(r.config["task"]) for r in runs if r.config.get("task")}
@@ -91,6 +95,17 @@ def plot_metric(runs, metric: str, x: str = "round", out_png: PathLike = "plot.p
     out_png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_png, dpi=120)
     return out_png
+
+
+def _x_label_and_legends(lines, x: str):
+    """The x-axis label and each line's legend entry. With x="time" over runs whose clocks differ (simulated on
+    one, measured on another) the label lists the clocks and each entry says which one its line uses."""
+    keys = set().union(*(line["x_keys"] for line in lines))
+    legends = [line["label"] for line in lines]
+    if x == TIME and len(keys) > 1:
+        legends = [f"{line['label']} [{', '.join(TIME_KINDS[k] for k in TIME_AXES if k in line['x_keys'])}]"
+                   for line in lines]
+    return axis_label(x, keys), legends
 
 
 def _title(metric: str, kinds) -> str:

@@ -8,10 +8,11 @@ import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Sequence, Union
+from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
+from .axes import TIME, TIME_AXES, X_AXES, time_axis
 from .errors import ReportError, ReportWarning
 
 CONFIG = "config.json"
@@ -35,12 +36,14 @@ class Run:
     rows: List[dict] = field(default_factory=list)
 
     def series(self, metric: str, x: str = "round"):
-        """(x, mean, min, max) arrays over the rows that have both x and ``metric``_mean."""
+        """(x, mean, min, max) arrays over the rows that have both x and ``metric``_mean; x="time" is the run's
+        time_axis (empty arrays when it has none)."""
         xs, means, los, his = [], [], [], []
-        for row in self.rows:
-            if x not in row or f"{metric}_mean" not in row:
+        key = self.x_key(x)
+        for row in self.rows if key is not None else []:
+            if key not in row or f"{metric}_mean" not in row:
                 continue
-            xv, mean = _num(row[x]), _num(row[f"{metric}_mean"])
+            xv, mean = _num(row[key]), _num(row[f"{metric}_mean"])
             lo, hi = _num(row.get(f"{metric}_min")), _num(row.get(f"{metric}_max"))
             if math.isnan(lo) or math.isnan(hi):
                 per_robot = np.asarray([_num(v) for v in (row.get("robots") or {}).get(metric) or []], dtype=float)
@@ -51,6 +54,21 @@ class Run:
             los.append(lo)
             his.append(hi)
         return tuple(np.asarray(a, dtype=float) for a in (xs, means, los, his))
+
+    @property
+    def time_axis(self) -> Optional[str]:
+        """What x="time" means for this run: ``simulated_time`` where its rows have it (simulated network with a
+        link model), else ``training_time`` (wall time less evaluation), else ``wall_time``; None for none."""
+        return time_axis(self.rows)
+
+    def x_key(self, x: str) -> Optional[str]:
+        """The log key that x axis x reads in this run's rows: x itself, or for "time" the run's time_axis."""
+        return self.time_axis if x == TIME else x
+
+    def logs(self, x: str) -> bool:
+        """Whether some row has x axis x."""
+        key = self.x_key(x)
+        return key is not None and any(key in row for row in self.rows)
 
     @property
     def centralized(self) -> bool:
@@ -217,6 +235,16 @@ def _check_metric(runs: Sequence[Run], metric: str):
     if not any(f"{metric}_mean" in row for r in runs for row in r.rows):
         available = sorted({m for r in runs for m in metrics_of(r)})
         raise ReportError(f"metric {metric!r} is in no run (available: {', '.join(available) or 'none'})")
+
+
+def _check_x_logged(runs: Sequence[Run], x: str):
+    """A ReportError naming the logs and what they do log when no run has a row with x axis x."""
+    if any(r.logs(x) for r in runs):
+        return
+    logged = [a for a in X_AXES if any(r.logs(a) for r in runs)]
+    where = str(runs[0].path / LOG) if len(runs) == 1 else f"{len(runs)} runs ({runs[0].path / LOG}, ...)"
+    what = ", ".join(TIME_AXES[:-1]) + f" or {TIME_AXES[-1]}" if x == TIME else x
+    raise ReportError(f"x axis {x!r} is in no run: {where} log no {what} (axes logged: {', '.join(logged) or 'none'})")
 
 
 def default_higher_is_better(metric: str) -> bool:

@@ -9,7 +9,7 @@ import numpy as np
 
 from .axes import _check_x
 from .errors import ReportError, ReportWarning
-from .runs import Run, _as_runs, _check_metric, _labels, _metric_name, group_runs
+from .runs import Run, _as_runs, _check_metric, _check_x_logged, _labels, _metric_name, group_runs
 
 BANDS = ("auto", "seeds", "robots")
 
@@ -74,17 +74,20 @@ def group_series(runs, metric: str, x: str = "round"):
     rounds, different cadences) each run's curve is put on a common grid by linear interpolation (numpy.interp)
     over the range of x that every run covers: the grid is the union of the runs' x values in that range, so
     points logged by every run keep their exact values; rows with NaN are dropped first. The curve is empty (with
-    a ReportWarning) when the runs share no range. Runs without rows holding ``x`` and the metric are left out."""
+    a ReportWarning) when the runs share no range. Runs without rows holding ``x`` and the metric are left out.
+    x="time" reads each run's Run.time_axis (simulated_time, else training_time, else wall_time)."""
     _check_x(x)
     runs = _as_runs(runs)
     metric = _metric_name(metric)
     _check_metric(runs, metric)
+    _check_x_logged(runs, x)
     return _group_series(runs, metric, x)[:4]
 
 
 def _lines(runs: List[Run], metric: str, x: str, band: str, warn: bool = True) -> List[dict]:
     """What plot_metric draws: one dict per line, {"label", "runs", "kind" ("robots" or "seeds"), "xs", "mean",
-    "lo", "hi"} (xs in logged units), in the order of runs / groups; lines without data are left out."""
+    "lo", "hi", "centralized", "x_keys"} (xs in logged units; x_keys: the log keys x read in the line's runs,
+    which differ from x only for "time"), in the order of runs / groups; lines without data are left out."""
     if band == "robots":
         units = [(label, [run]) for run, label in zip(runs, _labels(runs))]
     else:
@@ -105,5 +108,6 @@ def _lines(runs: List[Run], metric: str, x: str, band: str, warn: bool = True) -
             continue
         lines.append({"index": index, "label": label, "runs": members, "kind": "seeds" if seeds else "robots",
                       "xs": xs, "mean": mean, "lo": lo, "hi": hi,
-                      "centralized": all(r.centralized for r in members)})
+                      "centralized": all(r.centralized for r in members),
+                      "x_keys": {r.x_key(x) for r in members if r.logs(x)}})
     return lines
