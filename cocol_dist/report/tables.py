@@ -164,7 +164,10 @@ def _fmt_mb(mb) -> str:
 def _fmt_seconds(v) -> str:
     if v is None or math.isnan(v):
         return "n/a"
-    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.3g}"
+    if abs(v) >= 100:
+        return f"{v:.0f}"
+    # below a second, hundredths: a run's first evaluation at 5e-06 s reads 0, not in exponent notation
+    return f"{v:.3g}" if abs(v) >= 1 else f"{v:.2f}".rstrip("0").rstrip(".")
 
 
 def _seconds_cell(cell: dict, clock: Optional[str]) -> str:

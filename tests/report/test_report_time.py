@@ -5,6 +5,7 @@ from report_runs import assert_png, row, seed_config, write_run
 from cocol_dist import report as rep
 from cocol_dist.report.plots import _x_label_and_legends
 from cocol_dist.report.series import _lines
+from cocol_dist.report.tables import _fmt_seconds
 
 pytest.importorskip("matplotlib")
 
@@ -60,6 +61,11 @@ def test_time_resolves_to_simulated_then_training_then_wall_time(clocks):
     # an explicit clock is read as it is, even where "time" would prefer another
     assert clocks["sim"].series("accuracy", "training_time")[0].tolist() == [0, 9.5, 19, 28.5]
     assert clocks["sim"].series("accuracy", "wall_time")[0].tolist() == [0, 10, 20, 30]
+
+
+def test_seconds_are_shown_without_exponents():
+    assert [_fmt_seconds(v) for v in (5.3e-06, 0.5, 0.123, 1.333, 36.67, 1234.5, None)] == [
+        "0", "0.5", "0.12", "1.33", "36.7", "1234", "n/a"]
 
 
 def test_a_clock_logged_as_null_does_not_count(tmp_path):
