@@ -31,3 +31,10 @@ def run_job(cmd, out: str, settings: dict, cwd: str, env: dict) -> None:
         subprocess.run(cmd, cwd=cwd, env=env, check=True, stdout=log, stderr=subprocess.STDOUT)
     with open(os.path.join(out, "done"), "w") as f:
         json.dump({"seconds": time.perf_counter() - t0, "settings": settings}, f)
+
+
+def mark_done(path: str, settings: dict, seconds: float) -> None:
+    """Record that the run in `path` finished with `settings` (for runs not started by `run_job`)."""
+    os.makedirs(path, exist_ok=True)
+    with open(os.path.join(path, "done"), "w") as f:
+        json.dump({"seconds": seconds, "settings": settings}, f)

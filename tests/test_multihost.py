@@ -2,8 +2,9 @@
 
 Host A (10.231.7.1, node rank 0, ranks 0-1) and host B (10.231.7.2, node rank 1, ranks 2-3) reach each
 other only over the veth pair; GLOO_SOCKET_IFNAME makes gloo bind to it. The namespace set-up lives in
-benchmarks/wire_bytes.py (`two_hosts`, `run_team`). Needs root and iproute2 (CI runs as root and installs
-iproute2); elsewhere the test is skipped with the reason.
+benchmarks/wire_bytes.py (`two_hosts`, `run_team`). The second test takes the veth down mid-run and
+checks that every robot stops within --timeout naming its silent neighbour, with whole files. Needs root
+and iproute2 (CI runs as root and installs iproute2); elsewhere the test is skipped with the reason.
 """
 from __future__ import annotations
 
@@ -60,3 +61,64 @@ def test_two_hosts_over_veth(hosts):
     assert distance < 1e-2, both
     per_message = 2 * DIM * 8 + 48      # θ̂ and y in float64, plus the 48-byte header
     assert sent == ROUNDS * DEGREE * per_message, both
+
+
+LINK_TIMEOUT = 8.0  # --timeout of the link-down run: how long a robot waits for a silent neighbour
+
+
+def test_a_link_that_stops_passing_traffic_ends_the_run_naming_the_neighbour_and_keeps_whole_files(hosts, tmp_path):
+    """The veth taken down mid-run (no reset, packets just vanish, as when a radio goes out of range):
+    every robot stops within --timeout (plus start-up slack) with an error naming its silent neighbour;
+    the log holds only whole rows and every checkpoint loads."""
+    import json
+    import subprocess
+    import time
+
+    import torch
+
+    from synthetic import write_mnist_test_set
+
+    a, b = hosts
+    (tmp_path / "mnist").mkdir()
+    data = write_mnist_test_set(tmp_path / "mnist", per_class=30, seed=1, learnable=True)
+    run = tmp_path / "run"
+    args = ["--algorithm", "cocol", "--split", "two-classes", "--rounds", "100000", "--eval-every", "5",
+            "--checkpoint-every", "5", "--no-progress", "--out", str(run), "--data-dir", str(data),
+            "--timeout", str(LINK_TIMEOUT)]
+    procs = []
+    try:
+        for k, h in enumerate((a, b)):
+            env = dict(os.environ, OMP_NUM_THREADS="1", GLOO_SOCKET_IFNAME=h.ifname,
+                       PYTHONPATH=os.pathsep.join(filter(None, [ROOT, os.environ.get("PYTHONPATH")])))
+            cmd = wire_bytes.node_command(h, k, a, 29530, "examples/mnist.py", args, cli=True)
+            procs.append(subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                          text=True, start_new_session=True))
+        log = run / "log.jsonl"
+        deadline = time.monotonic() + TIMEOUT
+        while time.monotonic() < deadline and not (log.exists() and len(log.read_text().splitlines()) >= 3):
+            assert all(p.poll() is None for p in procs), "the run ended before the link went down"
+            time.sleep(0.2)
+        assert log.exists(), "the run never logged"
+        subprocess.run(["ip", "-n", a.ns, "link", "set", "dev", a.ifname, "down"], check=True, timeout=30)
+        down = time.monotonic()
+        outputs = [p.communicate(timeout=LINK_TIMEOUT + 60)[0] for p in procs]
+        stopped_after = time.monotonic() - down
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                os.killpg(p.pid, 9)
+                p.wait()
+    both = "\n".join(f"--- node {k} ---\n{o[-3000:]}" for k, o in enumerate(outputs))
+    assert all(p.returncode != 0 for p in procs), both
+    assert stopped_after < LINK_TIMEOUT + 30, both
+    # each rank's one cross-host neighbour on ring(4) with ranks 0,1 | 2,3: 0-3, 1-2
+    for rank, neighbour in ((0, 3), (1, 2), (2, 1), (3, 0)):
+        assert re.search(rf"error: NeighborTimeout: rank {rank}, round \d+: .*neighbour rank {neighbour}: it did "
+                         rf"not answer within {LINK_TIMEOUT:g} s", both), (rank, both)
+    rows = [json.loads(line) for line in log.read_text().splitlines()]  # whole rows only
+    assert [r["round"] for r in rows] == [5 * k for k in range(len(rows))]
+    for robot in range(4):
+        saved = sorted((run / "checkpoints" / f"robot{robot}").iterdir())
+        assert saved and not [p for p in saved if p.suffix == ".tmp"], saved
+        for path in saved:
+            torch.load(path, weights_only=False)

@@ -1,0 +1,480 @@
+"""Weak radio links: time to accuracy over a rate-limited link, measured on shaped veth and simulated.
+
+    sudo python benchmarks/weak_links.py                                   # every phase (resumable)
+    sudo python benchmarks/weak_links.py --phase veth --rates 1mbit --seeds 0
+    python benchmarks/weak_links.py --phase validate                       # needs the veth runs
+    python benchmarks/weak_links.py --phase teams --teams 10 20 50 100
+    python benchmarks/weak_links.py --report-only                          # rewrite the page
+
+Phases (each run is skipped when its results exist with the same settings; results live under
+docs/results/weak_links/, so the page can be rebuilt from a clean checkout):
+
+- **veth**: MNIST on 4 robots across two emulated hosts (network namespaces joined by a veth pair,
+  benchmarks/wire_bytes.py), ranks 0,1 on host A and 2,3 on host B on ring(4), so the edges 1-2 and 3-0
+  cross the link. Both ends of the veth are rate-limited with tc's token bucket (`tbf`); delay and loss
+  would need `netem`, which is used only where the kernel has it (detected; the page says which runs had
+  it). Each run stops at --target mean accuracy, at --rounds, or at --time-limit seconds.
+- **validate**: the simulated network with the same 4 robots, the same link (a link file that puts the
+  crossing edges of each direction on one shared channel at the shaped rate; edges inside a host are
+  unlimited) for --validate-rounds rounds: simulated vs measured time per round.
+- **teams**: Table I-sized teams (N robots, the scaling benchmark's random graph and two-classes split)
+  on the simulated network, each run priced on every --team-rates link at once, to --target.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from typing import List, Optional, Sequence
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import wire_bytes  # noqa: E402
+from jobs import finished, mark_done  # noqa: E402
+
+RESULTS = os.path.join(ROOT, "docs", "results", "weak_links")
+PAGE = os.path.join(ROOT, "docs", "results", "weak_links.md")
+DATA = os.path.join(ROOT, "..", "shared", "data", "mnist")
+THRESHOLDS = (0.90, 0.93)
+# settings = algorithm:compression; the compressors are the best of docs/results/compression.md
+SETTINGS = ("cocol:none", "cocol:sign", "cocol:qsgd:4", "dinno:none", "dinno:qsgd:8", "dinno:sign")
+# Ethernet + IPv4 + TCP (timestamps) headers per full 1448-byte segment: what tbf counts beyond our bytes
+TCP_FRAMING = 66 / 1448
+HOST_OF = (0, 0, 1, 1)  # ranks 0,1 on host A, 2,3 on host B
+TC_LATENCY = "2s"       # tbf queue length in time: large, so the shaper delays packets instead of dropping them
+
+
+# -- traffic control on the emulated hosts ---------------------------------------------------------------
+def _tc(host: wire_bytes.Host, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", "netns", "exec", host.ns, "tc", *args], capture_output=True, text=True,
+                          check=check, timeout=30)
+
+
+def shape(host: wire_bytes.Host, rate: str) -> str:
+    """Rate-limit what `host` sends over its veth end with a token bucket; returns the qdisc as tc shows it.
+    The bucket holds 20 ms of traffic (at least 16 KiB, so a full-size frame always fits)."""
+    from cocol_dist.links import parse_rate
+    burst = max(16 * 1024, int(parse_rate(rate) / 8 * 0.02))
+    _tc(host, "qdisc", "replace", "dev", host.ifname, "root", "tbf", "rate", rate, "burst", str(burst),
+        "latency", TC_LATENCY)
+    return _tc(host, "qdisc", "show", "dev", host.ifname).stdout.strip()
+
+
+def netem_available(host: wire_bytes.Host) -> bool:
+    """Whether this kernel offers netem (delay, loss); tried on the namespace's loopback and removed."""
+    ok = _tc(host, "qdisc", "add", "dev", "lo", "root", "netem", "delay", "1ms", check=False).returncode == 0
+    if ok:
+        _tc(host, "qdisc", "del", "dev", "lo", "root", check=False)
+    return ok
+
+
+def veth_link_file(rate: str, path: str) -> str:
+    """The 4-robot two-host layout as a link file: each direction of the veth is one shared channel."""
+    edges = [{"src": i, "dst": j, "channel": "A->B" if HOST_OF[i] == 0 else "B->A"}
+             for i in range(4) for j in range(4) if HOST_OF[i] != HOST_OF[j]]
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump({"rate": "inf", "channels": {"A->B": rate, "B->A": rate}, "edges": edges}, f, indent=1)
+    return path
+
+
+# -- runs ---------------------------------------------------------------------------------------------------
+def _split(setting: str):
+    alg, _, spec = setting.partition(":")
+    return alg, spec or "none"
+
+
+def mnist_args(setting: str, seed: int, rounds: int, eval_every: int, target: float, out: str,
+               data_dir: str) -> List[str]:
+    alg, spec = _split(setting)
+    args = ["--algorithm", alg, "--split", "two-classes", "--rounds", str(rounds), "--eval-every", str(eval_every),
+            "--stop-at", str(target), "--seed", str(seed), "--no-progress", "--out", out, "--data-dir", data_dir,
+            "--label", f"{alg} {spec}"]
+    return args + (["--compression", spec] if spec != "none" else [])
+
+
+def read_rows(run: str) -> List[dict]:
+    """The rows of a run's log that are whole (a run stopped by the time limit may end mid-line)."""
+    rows = []
+    path = os.path.join(run, "log.jsonl")
+    if os.path.exists(path):
+        for line in open(path, encoding="utf-8"):
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+    return rows
+
+
+def _keep(src: str, dst: str, extra: dict) -> None:
+    """Copy what the page needs (config and log, not the models) into the results tree."""
+    os.makedirs(dst, exist_ok=True)
+    for name in ("config.json", "log.jsonl"):
+        if os.path.exists(os.path.join(src, name)):
+            shutil.copy(os.path.join(src, name), os.path.join(dst, name))
+    with open(os.path.join(dst, "run.json"), "w", encoding="utf-8") as f:
+        json.dump(extra, f, indent=1)
+
+
+def veth_phase(args) -> None:
+    jobs = [(seed, rate, s) for seed in args.seeds for rate in args.rates for s in args.settings]
+    todo = [j for j in jobs if not finished(veth_dir(*j), veth_settings(args, *j))]
+    if not todo:
+        return
+    try:
+        ctx = wire_bytes.two_hosts("cocolwl")
+        a, b = ctx.__enter__()
+    except wire_bytes.NetnsUnavailable as e:
+        print(f"weak_links: skipping the veth phase: cannot emulate two hosts: {e}", file=sys.stderr)
+        return
+    try:
+        netem = netem_available(a)
+        port = 29610
+        for seed, rate, setting in todo:
+            port += 1
+            qdiscs = [shape(h, rate) for h in (a, b)]
+            out = veth_dir(seed, rate, setting)
+            with tempfile.TemporaryDirectory() as tmp:
+                run = os.path.join(tmp, "run")
+                margs = mnist_args(setting, seed, args.rounds, args.eval_every, args.target, run, args.data_dir)
+                print(f"== veth {rate} {setting} seed {seed}", flush=True)
+                started = time.perf_counter()
+                stopped = "target or rounds"
+                try:
+                    results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
+                                                  timeout=args.time_limit, cli=True)
+                    bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
+                    if bad:
+                        raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
+                except TimeoutError:
+                    stopped = f"time limit ({args.time_limit:g} s)"
+                wall = time.perf_counter() - started
+                _keep(run, out, {"rate": rate, "setting": setting, "seed": seed, "stopped": stopped,
+                                 "wall_s": wall, "netem": netem, "qdiscs": qdiscs})
+            mark_done(out, veth_settings(args, seed, rate, setting), wall)
+            last = (read_rows(out) or [{}])[-1]
+            print(f"   round {last.get('round')}: accuracy {last.get('accuracy_mean', float('nan')):.4f} after "
+                  f"{last.get('training_time', float('nan')):.1f} s of training ({stopped})", flush=True)
+    finally:
+        ctx.__exit__(None, None, None)
+
+
+def veth_dir(seed: int, rate: str, setting: str) -> str:
+    return os.path.join(RESULTS, "veth", rate, f"{setting.replace(':', '-')}-s{seed}")
+
+
+def veth_settings(args, seed, rate, setting) -> dict:
+    return {"rate": rate, "setting": setting, "seed": seed, "rounds": args.rounds, "eval_every": args.eval_every,
+            "target": args.target, "time_limit": args.time_limit}
+
+
+def per_round(rows: List[dict], key: str) -> Optional[float]:
+    last = rows[-1] if rows else None
+    return last[key] / last["round"] if last and last.get("round") and key in last else None
+
+
+def validate_phase(args) -> None:
+    """For each finished veth run of seed 0: the same team in the simulated network with the veth's link."""
+    for rate in args.rates:
+        for setting in args.settings:
+            measured = read_rows(veth_dir(args.seeds[0], rate, setting))
+            compute = per_round(measured, "compute_seconds")
+            if compute is None:
+                continue
+            for kind, compute_time in (("gloo compute", compute), ("own compute", None)):
+                out = os.path.join(RESULTS, "validate", rate, f"{setting.replace(':', '-')}-{kind.split()[0]}")
+                settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds, "kind": kind,
+                            "compute_time": None if compute_time is None else round(compute_time, 6)}
+                if finished(out, settings):
+                    continue
+                with tempfile.TemporaryDirectory() as tmp:
+                    run = os.path.join(tmp, "run")
+                    cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", "4", "--threads", "1",
+                           *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
+                                       args.data_dir),
+                           "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
+                           "--link-overhead", f"{TCP_FRAMING:.4f}"]
+                    if compute_time is not None:
+                        cmd += ["--compute-time", f"{compute_time:.6f}"]
+                    print(f"== validate {rate} {setting} ({kind})", flush=True)
+                    started = time.perf_counter()
+                    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
+                                   env=dict(os.environ, OMP_NUM_THREADS="1"))
+                    _keep(run, out, {"rate": rate, "setting": setting, "kind": kind, "command": _shown(cmd)})
+                mark_done(out, settings, time.perf_counter() - started)
+
+
+def teams_phase(args) -> None:
+    for n in args.teams:
+        for setting in args.team_settings:
+            out = os.path.join(RESULTS, "teams", f"n{n}", setting.replace(":", "-"))
+            settings = {"n": n, "setting": setting, "rates": args.team_rates, "target": args.target,
+                        "rounds": args.team_rounds}
+            if finished(out, settings):
+                continue
+            with tempfile.TemporaryDirectory() as tmp:
+                run = os.path.join(tmp, "run")
+                cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", str(n), "--threads", "1",
+                       "--topology", "random",
+                       *mnist_args(setting, 0, args.team_rounds, 20, args.target, run, args.data_dir),
+                       "--link-rate", *args.team_rates]
+                print(f"== teams N={n} {setting}", flush=True)
+                started = time.perf_counter()
+                subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
+                               env=dict(os.environ, OMP_NUM_THREADS="1"))
+                _keep(run, out, {"n": n, "setting": setting, "command": _shown(cmd)})
+            mark_done(out, settings, time.perf_counter() - started)
+
+
+def _shown(cmd: Sequence[str]) -> str:
+    """A command as the page shows it: paths relative to the checkout, temporary ones as placeholders."""
+    shown = []
+    for part in cmd:
+        part = str(part)
+        if part == sys.executable:
+            part = "python"
+        elif part.startswith(tempfile.gettempdir()):
+            part = "OUT/" + os.path.basename(part)
+        elif os.path.isabs(part):
+            part = os.path.relpath(part, ROOT)
+        shown.append(part)
+    return shlex.join(shown)
+
+
+# -- the page -------------------------------------------------------------------------------------------
+def first(rows: List[dict], threshold: float, key: str) -> Optional[float]:
+    for r in rows:
+        if r.get("accuracy_mean", 0.0) >= threshold:
+            return r.get(key) if "." not in key else r.get("simulated_times", {}).get(key.split(".", 1)[1])
+    return None
+
+
+def stats(values: Sequence[Optional[float]], digits: int = 0, unit: str = "") -> str:
+    got = [v for v in values if v is not None]
+    if not got:
+        return "not reached"
+    mean = sum(got) / len(got)
+    text = f"{mean:,.{digits}f}{unit}"
+    if len(got) > 1:
+        text += f" ({min(got):,.{digits}f}–{max(got):,.{digits}f})"
+    if len(got) < len(values):
+        text += f", {len(values) - len(got)} of {len(values)} not reached"
+    return text
+
+
+def _fmt_time(seconds: Optional[float]) -> str:
+    if seconds is None:
+        return "–"
+    return f"{seconds / 60:.1f} min" if seconds >= 120 else f"{seconds:.0f} s"
+
+
+def page(args, argv: Sequence[str]) -> str:
+    cmd = "python benchmarks/weak_links.py" + (" " + shlex.join(argv) if argv else "")
+    lines = ["# Weak links: time to accuracy over a rate-limited link",
+             "", f"Produced by `sudo {cmd}` on {os.cpu_count()} CPU cores ({platform.machine()}, shared with other "
+             f"jobs), {time.strftime('%Y-%m-%d')}. Data: MNIST, offline 10k test set "
+             f"(`{os.path.relpath(args.data_dir, ROOT)}`), two-classes split. Raw logs: "
+             f"`docs/results/weak_links/`.", ""]
+    lines += veth_section(args) + validate_section(args) + teams_section(args)
+    return "\n".join(lines) + "\n"
+
+
+def _veth_runs(args, rate, setting) -> List[List[dict]]:
+    return [read_rows(veth_dir(seed, rate, setting)) for seed in args.seeds
+            if os.path.exists(os.path.join(veth_dir(seed, rate, setting), "done"))]
+
+
+def _run_info(args, rate, setting) -> List[dict]:
+    out = []
+    for seed in args.seeds:
+        path = os.path.join(veth_dir(seed, rate, setting), "run.json")
+        if os.path.exists(path):
+            out.append(json.load(open(path, encoding="utf-8")))
+    return out
+
+
+def veth_section(args) -> List[str]:
+    lines = ["## Measured: 4 robots, two hosts, a shaped link", "",
+             "ring(4), ranks 0,1 on host A and 2,3 on host B: the edges 1–2 and 3–0 cross the veth pair, whose two "
+             "ends are rate-limited with `tc qdisc … tbf rate R` (token bucket of 20 ms, queue of "
+             f"{TC_LATENCY}: packets wait instead of being dropped). netem (delay, loss): "
+             f"{_netem_text(args)}. Time = `training_time`, the run's wall clock minus its evaluations "
+             "(gathering every model on rank 0 for the consensus error is instrumentation, not training); "
+             "a run stops at the first evaluation (every "
+             f"{args.eval_every} rounds) reaching {args.target:.0%}, at {args.rounds} rounds, or after "
+             f"{args.time_limit:g} s.", "",
+             "| link | algorithm | compression | seeds | time to 90 % | time to 93 % | s per round | compute | "
+             "communication | MB to 93 % (all robots) | final accuracy |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for rate in args.rates:
+        for setting in args.settings:
+            runs = [r for r in _veth_runs(args, rate, setting) if r]
+            if not runs:
+                continue
+            alg, spec = _split(setting)
+            t90 = [first(r, 0.90, "training_time") for r in runs]
+            t93 = [first(r, 0.93, "training_time") for r in runs]
+            mb93 = [None if (b := first(r, 0.93, "bytes")) is None else b / 1e6 for r in runs]
+            per = [per_round(r, "training_time") for r in runs]
+            comp = [per_round(r, "compute_seconds") for r in runs]
+            comm = [per_round(r, "communication_seconds") for r in runs]
+            final = [r[-1]["accuracy_mean"] for r in runs]
+            lines.append(f"| {rate} | {alg} | {spec} | {len(runs)} | {stats(t90, 0, ' s')} | {stats(t93, 0, ' s')} | "
+                         f"{stats(per, 3)} | {stats(comp, 3)} | {stats(comm, 3)} | {stats(mb93, 1)} | "
+                         f"{stats(final, 4)} |")
+    stopped = [(rate, s, i) for rate in args.rates for s in args.settings for i in _run_info(args, rate, s)
+               if i.get("stopped", "").startswith("time limit")]
+    if stopped:
+        lines += ["", "Stopped by the time limit before the target: " + "; ".join(
+            f"{rate} {s} seed {i['seed']}" for rate, s, i in stopped) + "."]
+    return lines + [""]
+
+
+def _netem_text(args) -> str:
+    infos = [i for rate in args.rates for s in args.settings for i in _run_info(args, rate, s)]
+    if not infos:
+        return "not probed"
+    had = sorted({bool(i.get("netem")) for i in infos})
+    return ("available and used" if had == [True] else
+            "not offered by this kernel (`tc qdisc add … netem` fails), so every run here is rate-limited only, "
+            "without added delay or loss" if had == [False] else "available on some runs only")
+
+
+def validate_section(args) -> List[str]:
+    lines = ["## The link model against the shaped link", "",
+             "The simulated network with the same 4 robots and seed, priced with a link file "
+             "(`benchmarks/weak_links.py: veth_link_file`) that puts the two crossing edges of each direction "
+             "on one shared transmitter at the shaped rate, intra-host edges unlimited, and "
+             f"`--link-overhead {TCP_FRAMING:.4f}` (66 bytes of Ethernet/IP/TCP headers per 1448-byte segment, "
+             "which tbf counts). *gloo compute*: `--compute-time` set to the measured run's compute per round "
+             "(validates the link model alone); *own compute*: the simulated team's own measured compute "
+             f"(one process, {os.cpu_count()} cores, no contention between robots). {args.validate_rounds} "
+             "rounds each.", "",
+             "| link | setting | measured s/round | simulated (gloo compute) | error | simulated (own compute) "
+             "| error |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    worst = 0.0
+    for rate in args.rates:
+        for setting in args.settings:
+            measured = per_round(read_rows(veth_dir(args.seeds[0], rate, setting)), "training_time")
+            sims = {}
+            for kind in ("gloo", "own"):
+                rows = read_rows(os.path.join(RESULTS, "validate", rate, f"{setting.replace(':', '-')}-{kind}"))
+                sims[kind] = per_round(rows, "simulated_time")
+            if measured is None or sims["gloo"] is None:
+                continue
+            err = {k: (v / measured - 1) if v is not None else None for k, v in sims.items()}
+            worst = max(worst, abs(err["gloo"] or 0.0))
+            cell = {k: ("–" if v is None else f"{v:.3f}") for k, v in sims.items()}
+            ecell = {k: ("–" if v is None else f"{v:+.0%}") for k, v in err.items()}
+            lines.append(f"| {rate} | {setting} | {measured:.3f} | {cell['gloo']} | {ecell['gloo']} | {cell['own']} | "
+                         f"{ecell['own']} |")
+    if worst:
+        lines += ["", f"Largest error with the measured compute: {worst:.0%} (target: within 15 %)."]
+    return lines + [""]
+
+
+def teams_section(args) -> List[str]:
+    lines = ["## Simulated: Table I-sized teams", "",
+             "The scaling benchmark's setting (random graph with algebraic connectivity 1 ± 0.01, two-classes "
+             "split, seed 0) on the simulated network, every run priced on each link at once "
+             f"(`--link-rate {' '.join(args.team_rates)}`, unicast: a robot sends to its neighbours one after "
+             "another; compute: measured here, the team's local-step time divided by N). Time to "
+             f"{args.target:.0%} mean accuracy (first evaluation, every 20 rounds):", "",
+             "| N | algorithm | compression | rounds | MB (all robots) | " + " | ".join(
+                 f"time at {r}" for r in args.team_rates) + " |",
+             "|---:|---|---|---:|---:|" + "---:|" * len(args.team_rates)]
+    for n in args.teams:
+        for setting in args.team_settings:
+            rows = read_rows(os.path.join(RESULTS, "teams", f"n{n}", setting.replace(":", "-")))
+            if not rows:
+                continue
+            alg, spec = _split(setting)
+            hit = next((r for r in rows if r.get("accuracy_mean", 0) >= args.target), None)
+            if hit is None:
+                lines.append(f"| {n} | {alg} | {spec} | not reached in {rows[-1]['round']} | – | "
+                             + " | ".join("–" for _ in args.team_rates) + " |")
+                continue
+            times = [_fmt_time(hit.get("simulated_times", {}).get(r)) for r in args.team_rates]
+            lines.append(f"| {n} | {alg} | {spec} | {hit['round']} | {hit['bytes'] / 1e6:,.0f} | " + " | ".join(times)
+                         + " |")
+    return lines + [""]
+
+
+def plot(args) -> Optional[str]:
+    """Accuracy against training time, one panel per link rate, one line per setting (seed 0)."""
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    rates = [r for r in args.rates if any(_veth_runs(args, r, s) for s in args.settings)]
+    if not rates:
+        return None
+    fig, axes = plt.subplots(1, len(rates), figsize=(4.2 * len(rates), 3.4), squeeze=False, sharey=True)
+    for ax, rate in zip(axes[0], rates):
+        for setting in args.settings:
+            runs = [r for r in _veth_runs(args, rate, setting) if r]
+            if runs:
+                rows = runs[0]
+                ax.plot([r["training_time"] / 60 for r in rows], [r["accuracy_mean"] for r in rows],
+                        label=setting.replace(":", " ", 1), marker=".")
+        for t in THRESHOLDS:
+            ax.axhline(t, color="grey", lw=0.5, ls=":")
+        ax.set_title(f"link {rate}")
+        ax.set_xlabel("training time (min)")
+        ax.set_ylim(0.5, 1.0)
+    axes[0][0].set_ylabel("mean accuracy")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = os.path.join(RESULTS, "accuracy_vs_time.png")
+    os.makedirs(RESULTS, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--phase", nargs="+", choices=["veth", "validate", "teams"], default=["veth", "validate", "teams"])
+    ap.add_argument("--rates", nargs="+", default=["1mbit", "10mbit", "100mbit"], help="veth link rates (tc syntax)")
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), help="algorithm:compression pairs")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--rounds", type=int, default=400, help="veth runs: round cap")
+    ap.add_argument("--eval-every", type=int, default=10)
+    ap.add_argument("--target", type=float, default=0.93, help="runs stop at this mean accuracy")
+    ap.add_argument("--time-limit", type=float, default=420.0, help="veth runs: seconds before a run is stopped")
+    ap.add_argument("--validate-rounds", type=int, default=20)
+    ap.add_argument("--teams", nargs="+", type=int, default=[10, 20, 50, 100])
+    ap.add_argument("--team-settings", nargs="+", default=["cocol:none", "cocol:sign", "dinno:none", "dinno:qsgd:8"])
+    ap.add_argument("--team-rates", nargs="+", default=["1mbit", "10mbit"])
+    ap.add_argument("--team-rounds", type=int, default=1000)
+    ap.add_argument("--data-dir", default=DATA)
+    ap.add_argument("--report-only", action="store_true")
+    ap.add_argument("--produced-by", default=None, help="the command line to print on the page (default: this one)")
+    args = ap.parse_args(argv)
+    if not args.report_only:
+        if "veth" in args.phase:
+            veth_phase(args)
+        if "validate" in args.phase:
+            validate_phase(args)
+        if "teams" in args.phase:
+            teams_phase(args)
+    shown = args.produced_by.split() if args.produced_by else list(sys.argv[1:] if argv is None else argv)
+    plot(args)
+    text = page(args, shown)
+    with open(PAGE, "w", encoding="utf-8") as f:
+        f.write(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
