@@ -282,7 +282,7 @@ def page(args, argv: Sequence[str]) -> str:
              f"jobs), {time.strftime('%Y-%m-%d')}. Data: MNIST, offline 10k test set "
              f"(`{os.path.relpath(args.data_dir, ROOT)}`), two-classes split. Raw logs: "
              f"`docs/results/weak_links/`.", ""]
-    lines += veth_section(args) + validate_section(args) + teams_section(args)
+    lines += pick_section(args) + veth_section(args) + validate_section(args) + teams_section(args)
     return "\n".join(lines) + "\n"
 
 
@@ -298,6 +298,48 @@ def _run_info(args, rate, setting) -> List[dict]:
         if os.path.exists(path):
             out.append(json.load(open(path, encoding="utf-8")))
     return out
+
+
+def _mean(values: Sequence[Optional[float]]) -> Optional[float]:
+    """Mean over the seeds, or None unless every seed got there (a setting that sometimes misses is not
+    a safe pick)."""
+    got = [v for v in values if v is not None]
+    return sum(got) / len(got) if got and len(got) == len(values) else None
+
+
+def pick_section(args) -> List[str]:
+    """Per link rate, the measured settings ranked by time to each threshold (mean over seeds)."""
+    lines = ["## Which setting should I pick for my link?", "",
+             "Derived from the measured runs below (4 robots, two hosts, mean over the seeds that ran): the "
+             "fastest setting to each accuracy, and how much longer the uncompressed run of the same "
+             "algorithm took (or would take: *not reached* means it was still short of the target when the "
+             "run stopped).", "",
+             "| link | to | fastest setting | its time | next best | uncompressed same algorithm |",
+             "|---|---|---|---:|---|---:|"]
+    for rate in args.rates:
+        for threshold in THRESHOLDS:
+            times = {}
+            for setting in args.settings:
+                runs = [r for r in _veth_runs(args, rate, setting) if r]
+                if runs:
+                    times[setting] = _mean([first(r, threshold, "training_time") for r in runs])
+            ranked = sorted((t, s) for s, t in times.items() if t is not None)
+            if not times:
+                continue
+            if not ranked:
+                lines.append(f"| {rate} | {threshold:.0%} | none reached it | – | – | – |")
+                continue
+            best_t, best = ranked[0]
+            nxt = f"{ranked[1][1]} ({_fmt_time(ranked[1][0])})" if len(ranked) > 1 else "–"
+            plain = f"{_split(best)[0]}:none"
+            if plain == best:
+                versus = "(is uncompressed)"
+            elif plain in times and times[plain] is not None:
+                versus = f"{_fmt_time(times[plain])} ({times[plain] / best_t:.1f}× longer)"
+            else:
+                versus = "not reached" if plain in times else "not run"
+            lines.append(f"| {rate} | {threshold:.0%} | {best} | {_fmt_time(best_t)} | {nxt} | {versus} |")
+    return lines + [""]
 
 
 def veth_section(args) -> List[str]:
