@@ -96,7 +96,7 @@ def mnist_args(setting: str, seed: int, rounds: int, eval_every: int, target: fl
     alg, spec = _split(setting)
     args = ["--algorithm", alg, "--split", "two-classes", "--rounds", str(rounds), "--eval-every", str(eval_every),
             "--stop-at", str(target), "--seed", str(seed), "--no-progress", "--out", out, "--data-dir", data_dir,
-            "--label", f"{alg} {spec}"]
+            "--label", f"{alg} {spec}", "--no-consensus-error"]
     return args + (["--compression", spec] if spec != "none" else [])
 
 
@@ -172,7 +172,7 @@ def veth_dir(seed: int, rate: str, setting: str) -> str:
 
 def veth_settings(args, seed, rate, setting) -> dict:
     return {"rate": rate, "setting": setting, "seed": seed, "rounds": args.rounds, "eval_every": args.eval_every,
-            "target": args.target, "time_limit": args.time_limit}
+            "target": args.target, "time_limit": args.time_limit, "consensus_error": False}
 
 
 def per_round(rows: List[dict], key: str) -> Optional[float]:
@@ -342,7 +342,19 @@ def pick_section(args) -> List[str]:
     return lines + [""]
 
 
+def _used(args) -> dict:
+    """The veth settings the stored runs were made with (the page describes those, not this call's flags)."""
+    for rate in args.rates:
+        for setting in args.settings:
+            for seed in args.seeds:
+                done = os.path.join(veth_dir(seed, rate, setting), "done")
+                if os.path.exists(done):
+                    return json.load(open(done, encoding="utf-8"))["settings"]
+    return {"rounds": args.rounds, "eval_every": args.eval_every, "target": args.target, "time_limit": args.time_limit}
+
+
 def veth_section(args) -> List[str]:
+    used = _used(args)
     lines = ["## Measured: 4 robots, two hosts, a shaped link", "",
              "ring(4), ranks 0,1 on host A and 2,3 on host B: the edges 1–2 and 3–0 cross the veth pair, whose two "
              "ends are rate-limited with `tc qdisc … tbf rate R` (token bucket of 20 ms, queue of "
@@ -350,8 +362,11 @@ def veth_section(args) -> List[str]:
              f"{_netem_text(args)}. Time = `training_time`, the run's wall clock minus its evaluations "
              "(gathering every model on rank 0 for the consensus error is instrumentation, not training); "
              "a run stops at the first evaluation (every "
-             f"{args.eval_every} rounds) reaching {args.target:.0%}, at {args.rounds} rounds, or after "
-             f"{args.time_limit:g} s.", "",
+             f"{used['eval_every']} rounds) reaching {used['target']:.0%}, at {used['rounds']} rounds, or after "
+             f"{used['time_limit']:g} s. The runs pass `--no-consensus-error`: gathering every model on rank 0 "
+             "at each evaluation put 2 × 114 kB through the 1 Mbit/s link every 10 rounds, and the TCP "
+             "connections' recovery from that burst (spurious timeouts, loss probes) slowed the training rounds "
+             "after it by up to 10× (an earlier pass measured it).", "",
              "| link | algorithm | compression | seeds | time to 90 % | time to 93 % | s per round | compute | "
              "communication | MB to 93 % (all robots) | final accuracy |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]

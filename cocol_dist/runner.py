@@ -201,6 +201,9 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
                    help=f"stop after the evaluation where the mean {task.metrics[0] if task.metrics else 'metric'} "
                         "first reaches this value (bandwidth-to-target studies)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar (rank 0 prints one line per evaluation)")
+    g.add_argument("--consensus-error", action=argparse.BooleanOptionalAction, default=True,
+                   help="gather every robot's model on rank 0 at each evaluation for the consensus error; over a "
+                        "slow link that monitoring traffic costs more than training (and skews its timing)")
     f = p.add_argument_group("faults and restarts")
     f.add_argument("--checkpoint-every", type=int, default=0,
                    help="every K rounds each robot saves model, optimizer, RNG and log position (0: never)")
@@ -435,8 +438,8 @@ class RunLog:
 
 
 # Flags that may change between a run and its resumption; any other difference is refused.
-_RESUMABLE_FLAGS = {"out", "resume", "label", "no_progress", "threads", "eval_every", "stop_at", "checkpoint_every",
-                    "timeout", "data_dir", "download", "no_download"}
+_RESUMABLE_FLAGS = {"out", "resume", "label", "no_progress", "consensus_error", "threads", "eval_every", "stop_at",
+                    "checkpoint_every", "timeout", "data_dir", "download", "no_download"}
 
 
 class Checkpoints:
@@ -737,7 +740,7 @@ class Session:
             local = torch.tensor([[row[m] for m in names] + seconds + list(t) for row, t in
                                   zip(local_rows, opt.local_traffic())], dtype=torch.float64)
             gathered = opt.gather(local if self.simulated else local[0])
-            vectors = opt.gather(opt.flat.detach())
+            vectors = opt.gather(opt.flat.detach()) if self.args.consensus_error else None
             if gathered is None:
                 return bool(runtime.broadcast_int(0))
             rows = [dict(zip(names, g[:len(names)].tolist())) for g in gathered]
@@ -750,7 +753,8 @@ class Session:
                "monitor_bytes": sum(t[2] for t in traffic),
                "uncompressed_bytes": raw, "compression_ratio": raw / sent if sent else 1.0,
                **self.timer.fields(wall_time, robot_seconds),
-               "consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
+               **({"consensus_error": 0.0 if vectors is None else consensus_error(vectors)}
+                  if self.args.consensus_error else {})}
         if self.robot.log_fields is not None:
             row.update(self.robot.log_fields())
         row.update(summarize(rows))

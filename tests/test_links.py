@@ -120,8 +120,9 @@ def test_a_simulated_team_logs_the_time_its_link_would_take(mnist_dir, tmp_path)
     runner.run(MNISTTask(), ["--backend", "sim", "--robots", "4", "--split", "two-classes", "--rounds", "4",
                              "--eval-every", "2", "--data-dir", str(mnist_dir), "--no-progress", "--out", str(out),
                              "--link-rate", "1mbit", "10mbit", "--link-delay", "10ms", "--compute-time", "0.5",
-                             "--compression", "qsgd:8"])
+                             "--compression", "qsgd:8", "--no-consensus-error"])
     rows = _rows(out)
+    assert all("consensus_error" not in r for r in rows)  # no model gathered for it
     assert [r["round"] for r in rows] == [0, 2, 4]
     # ring(4), equal messages: each robot sends one message to each of its 2 neighbours a round, one
     # after the other, then waits for theirs (arriving at the same time, one delay later)

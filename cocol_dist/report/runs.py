@@ -21,9 +21,9 @@ LOG = "log.jsonl"
 # may change on resume), and descriptions that follow from the seed (random graph, data shards) or the machine.
 SEED_KEY = "seed"
 CENTRALIZED = "centralized"  # config["algorithm"] of a centralized run (cocol_dist.runner.CENTRALIZED)
-_NOT_DISTINGUISHING = frozenset({SEED_KEY, "label", "out", "resume", "no_progress", "eval_every", "stop_at",
-                                 "checkpoint_every", "timeout", "data_dir", "download", "no_download", "graph",
-                                 "data", "versions"})
+_NOT_DISTINGUISHING = frozenset({SEED_KEY, "label", "out", "resume", "no_progress", "consensus_error", "eval_every",
+                                 "stop_at", "checkpoint_every", "timeout", "data_dir", "download", "no_download",
+                                 "graph", "data", "versions"})
 
 PathLike = Union[str, "os.PathLike[str]"]
 
