@@ -124,46 +124,52 @@ def _keep(src: str, dst: str, extra: dict) -> None:
 
 
 def veth_phase(args) -> None:
+    """Each run gets two fresh emulated hosts: a run stopped by the time limit leaves robots that still
+    push their last messages through the shaped link until their --timeout, and they must not share
+    the link with the next run (removing the namespaces kills them)."""
     jobs = [(seed, rate, s) for seed in args.seeds for rate in args.rates for s in args.settings]
-    todo = [j for j in jobs if not finished(veth_dir(*j), veth_settings(args, *j))]
-    if not todo:
-        return
-    try:
-        ctx = wire_bytes.two_hosts("cocolwl")
-        a, b = ctx.__enter__()
-    except wire_bytes.NetnsUnavailable as e:
-        print(f"weak_links: skipping the veth phase: cannot emulate two hosts: {e}", file=sys.stderr)
-        return
-    try:
-        netem = netem_available(a)
-        port = 29610
-        for seed, rate, setting in todo:
-            port += 1
-            qdiscs = [shape(h, rate) for h in (a, b)]
-            out = veth_dir(seed, rate, setting)
-            with tempfile.TemporaryDirectory() as tmp:
-                run = os.path.join(tmp, "run")
-                margs = mnist_args(setting, seed, args.rounds, args.eval_every, args.target, run, args.data_dir)
-                print(f"== veth {rate} {setting} seed {seed}", flush=True)
-                started = time.perf_counter()
-                stopped = "target or rounds"
-                try:
-                    results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
-                                                  timeout=args.time_limit, cli=True)
-                    bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
-                    if bad:
-                        raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
-                except TimeoutError:
-                    stopped = f"time limit ({args.time_limit:g} s)"
-                wall = time.perf_counter() - started
-                _keep(run, out, {"rate": rate, "setting": setting, "seed": seed, "stopped": stopped,
-                                 "wall_s": wall, "netem": netem, "qdiscs": qdiscs})
-            mark_done(out, veth_settings(args, seed, rate, setting), wall)
-            last = (read_rows(out) or [{}])[-1]
-            print(f"   round {last.get('round')}: accuracy {last.get('accuracy_mean', float('nan')):.4f} after "
-                  f"{last.get('training_time', float('nan')):.1f} s of training ({stopped})", flush=True)
-    finally:
-        ctx.__exit__(None, None, None)
+    port = 29610
+    for seed, rate, setting in jobs:
+        if finished(veth_dir(seed, rate, setting), veth_settings(args, seed, rate, setting)):
+            continue
+        port += 1
+        try:
+            ctx = wire_bytes.two_hosts("cocolwl")
+            a, b = ctx.__enter__()
+        except wire_bytes.NetnsUnavailable as e:
+            print(f"weak_links: skipping the veth phase: cannot emulate two hosts: {e}", file=sys.stderr)
+            return
+        try:
+            veth_run(args, a, b, seed, rate, setting, port)
+        finally:
+            ctx.__exit__(None, None, None)
+
+
+def veth_run(args, a: wire_bytes.Host, b: wire_bytes.Host, seed: int, rate: str, setting: str, port: int) -> None:
+    netem = netem_available(a)
+    qdiscs = [shape(h, rate) for h in (a, b)]
+    out = veth_dir(seed, rate, setting)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = os.path.join(tmp, "run")
+        margs = mnist_args(setting, seed, args.rounds, args.eval_every, args.target, run, args.data_dir)
+        print(f"== veth {rate} {setting} seed {seed}", flush=True)
+        started = time.perf_counter()
+        stopped = "target or rounds"
+        try:
+            results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
+                                          timeout=args.time_limit, cli=True)
+            bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
+            if bad:
+                raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
+        except TimeoutError:
+            stopped = f"time limit ({args.time_limit:g} s)"
+        wall = time.perf_counter() - started
+        _keep(run, out, {"rate": rate, "setting": setting, "seed": seed, "stopped": stopped, "wall_s": wall,
+                         "netem": netem, "qdiscs": qdiscs})
+    mark_done(out, veth_settings(args, seed, rate, setting), wall)
+    last = (read_rows(out) or [{}])[-1]
+    print(f"   round {last.get('round')}: accuracy {last.get('accuracy_mean', float('nan')):.4f} after "
+          f"{last.get('training_time', float('nan')):.1f} s of training ({stopped})", flush=True)
 
 
 def veth_dir(seed: int, rate: str, setting: str) -> str:
@@ -172,7 +178,7 @@ def veth_dir(seed: int, rate: str, setting: str) -> str:
 
 def veth_settings(args, seed, rate, setting) -> dict:
     return {"rate": rate, "setting": setting, "seed": seed, "rounds": args.rounds, "eval_every": args.eval_every,
-            "target": args.target, "time_limit": args.time_limit, "consensus_error": False}
+            "target": args.target, "time_limit": args.time_limit, "consensus_error": False, "fresh_hosts": True}
 
 
 def per_round(rows: List[dict], key: str) -> Optional[float]:
@@ -353,6 +359,17 @@ def _used(args) -> dict:
     return {"rounds": args.rounds, "eval_every": args.eval_every, "target": args.target, "time_limit": args.time_limit}
 
 
+def _used(args) -> dict:
+    """The veth settings the stored runs were made with (the page describes those, not this call's flags)."""
+    for rate in args.rates:
+        for setting in args.settings:
+            for seed in args.seeds:
+                done = os.path.join(veth_dir(seed, rate, setting), "done")
+                if os.path.exists(done):
+                    return json.load(open(done, encoding="utf-8"))["settings"]
+    return {"rounds": args.rounds, "eval_every": args.eval_every, "target": args.target, "time_limit": args.time_limit}
+
+
 EARLIER = os.path.join(RESULTS, "earlier-pass-with-consensus-gather")
 
 
@@ -391,9 +408,10 @@ def veth_section(args) -> List[str]:
              "a run stops at the first evaluation (every "
              f"{used['eval_every']} rounds) reaching {used['target']:.0%}, at {used['rounds']} rounds, or after "
              f"{used['time_limit']:g} s. The runs pass `--no-consensus-error`: gathering every model on rank 0 "
-             "at each evaluation puts two models through the link every few rounds, and the TCP connections' "
-             "recovery from that burst (spurious timeouts, loss probes) slows the training rounds after it. "
-             + _earlier_pass_text(args), "",
+             "at each evaluation would put two whole models through the link each time, monitoring traffic "
+             "that a team in the field would not send. Every run gets two fresh emulated hosts: the robots of "
+             "a run stopped by the time limit keep pushing their last messages through the shaped link until "
+             "their own timeout, and must not share it with the next run.", "",
              "| link | algorithm | compression | seeds | time to 90 % | time to 93 % | s per round | compute | "
              "communication | MB to 93 % (all robots) | final accuracy |",
              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
