@@ -29,8 +29,13 @@ import numpy as np
 
 __all__ = [
     "TopologyError",
+    "TOPOLOGIES",
+    "from_name",
     "ring",
     "complete",
+    "star",
+    "line",
+    "grid",
     "disk",
     "algebraic_connectivity",
     "random_geometric",
@@ -114,6 +119,38 @@ def ring(n: int) -> nx.Graph:
 def complete(n: int) -> nx.Graph:
     """Complete graph over ``n`` nodes (all-to-all)."""
     return nx.complete_graph(_positive_int(n, "n"))
+
+
+def star(n: int) -> nx.Graph:
+    """Star over ``n`` nodes: node 0 is the hub, every other node is a leaf."""
+    return nx.star_graph(_positive_int(n, "n") - 1)
+
+
+def line(n: int) -> nx.Graph:
+    """Path ``0 - 1 - ... - n-1``."""
+    return nx.path_graph(_positive_int(n, "n"))
+
+
+def grid(n: int) -> nx.Graph:
+    """4-neighbour grid of ``rows x cols = n`` nodes, numbered row by row.
+
+    ``rows`` is the largest divisor of ``n`` not above ``sqrt(n)``, so the grid
+    is as square as ``n`` allows (12 -> 3x4; a prime n is a single row, i.e.
+    :func:`line`).
+    """
+    n = _positive_int(n, "n")
+    rows = max(d for d in range(1, math.isqrt(n) + 1) if n % d == 0)
+    cols = n // rows
+    graph = nx.Graph()
+    graph.add_nodes_from(range(n))
+    for r in range(rows):
+        for c in range(cols):
+            i = r * cols + c
+            if c + 1 < cols:
+                graph.add_edge(i, i + 1)
+            if r + 1 < rows:
+                graph.add_edge(i, i + cols)
+    return graph
 
 
 def _pairwise_distances(points: np.ndarray) -> np.ndarray:
@@ -502,6 +539,48 @@ def as_schedule(topology) -> Schedule:
         f"topology must be a networkx.Graph or a callable round -> graph, "
         f"got {type(topology).__name__}"
     )
+
+
+# ---------------------------------------------------------------------------
+# topologies by name
+
+
+TOPOLOGIES: Dict[str, str] = {
+    "ring": "cycle over the n robots (one edge for n=2)",
+    "complete": "all-to-all",
+    "star": "robot 0 is the hub, every other robot a leaf",
+    "line": "path 0 - 1 - ... - n-1",
+    "grid": "4-neighbour grid, as square as n allows (a prime n is a line)",
+    "random": "one random geometric graph with algebraic connectivity 1 ± 0.01, drawn with the seed, "
+              "static for the whole run",
+    "random-varying": "a fresh random geometric graph with algebraic connectivity 1 ± 0.01 every round, "
+                      "all of them derived from the seed",
+}
+
+
+def from_name(name: str, n: int, seed: int = 0):
+    """The topology called ``name`` (a key of :data:`TOPOLOGIES`) over ``n`` robots.
+
+    Returns a :class:`networkx.Graph` for the static names and a time-varying
+    schedule (``round -> graph``) for ``random-varying``.  ``seed`` only
+    matters for the random ones; every rank must pass the same one.  An
+    unknown name raises :class:`TopologyError` listing the valid names.
+    """
+    if name == "ring":
+        return ring(n)
+    if name == "complete":
+        return complete(n)
+    if name == "star":
+        return star(n)
+    if name == "line":
+        return line(n)
+    if name == "grid":
+        return grid(n)
+    if name == "random":
+        return random_geometric(n, fiedler=1.0, tol=0.01, seed=seed)
+    if name == "random-varying":
+        return random_geometric_schedule(n, fiedler=1.0, tol=0.01, seed=seed)
+    raise TopologyError(f"unknown topology {name!r}; valid names: {', '.join(TOPOLOGIES)}")
 
 
 # ---------------------------------------------------------------------------

@@ -25,8 +25,8 @@ from cocol_dist.runner import ArgumentParser, HelpFormatter, launch_rank
 def build_parser() -> argparse.ArgumentParser:
     ap = ArgumentParser(prog="quadratic.py", description=__doc__, formatter_class=HelpFormatter)
     ap.add_argument("--algorithm", default="cocol", choices=sorted(cd.ALGORITHMS))
-    ap.add_argument("--topology", default="ring", choices=["ring", "complete", "random"],
-                    help="ring, complete, or a random geometric graph (λ₂ = 1 ± 0.01) resampled every round")
+    ap.add_argument("--topology", default="ring", choices=list(cd.topology.TOPOLOGIES),
+                    help="; ".join(f"{name}: {text}" for name, text in cd.topology.TOPOLOGIES.items()))
     ap.add_argument("--rounds", type=int, default=300, help="communication rounds")
     ap.add_argument("--lr", type=float, default=0.2,
                     help="step size (gradient steps on ½‖Aᵢθ − bᵢ‖², whose curvature is at most about 3)")
@@ -51,9 +51,7 @@ def main(argv=None) -> None:
     problem = LeastSquares.random(n, dim=args.dim, seed=args.seed)
     theta_star = problem.optimum()
     theta = torch.nn.Parameter(torch.zeros(problem.dim, dtype=torch.float64))
-    topology = {"ring": lambda: cd.topology.ring(n), "complete": lambda: cd.topology.complete(n),
-                "random": lambda: cd.topology.random_geometric_schedule(n, fiedler=1.0, tol=0.01, seed=args.seed)
-                }[args.topology]()
+    topology = cd.topology.from_name(args.topology, n, args.seed)
     extra = {"inner": "sgd"} if args.algorithm in ("cocol", "dinno", "allreduce") else {}
     opt = cd.DecentralizedOptimizer([theta], algorithm=args.algorithm, topology=topology, lr=args.lr, **extra)
 

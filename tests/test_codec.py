@@ -19,7 +19,7 @@ CASES = {"cocol": ({"local_steps": 2, "mu": 0.3, "inner": "sgd"}, 0.1), "dsgt": 
          "kgt": ({"local_steps": 3}, 0.05)}
 
 
-def simulate(alg, options, lr, rounds, kind="random", n=N, snapshot=False, stop_after=None, resume=None,
+def simulate(alg, options, lr, rounds, kind="random-varying", n=N, snapshot=False, stop_after=None, resume=None,
              **compression):
     problem = LeastSquares.random(n, dim=DIM)
     theta = torch.nn.Parameter(torch.zeros(n, DIM, dtype=torch.float64))
@@ -79,7 +79,7 @@ ROUNDS = 12
 def _gloo(rank, n):
     out = {}
     for alg, opts, compression in SIM_GLOO:
-        out[alg] = least_squares_run(rank, n, {"algorithm": alg, "lr": 0.1, "rounds": ROUNDS, "topology": "random",
+        out[alg] = least_squares_run(rank, n, {"algorithm": alg, "lr": 0.1, "rounds": ROUNDS, "topology": "random-varying",
                                                "options": {**opts, **compression}, "problem": {"dim": DIM}})
     return out
 
@@ -195,7 +195,7 @@ GLOO_RESUME = {"dsgt": {"compression": "topk:0.2", "consensus_step": 0.5},
 def _interrupted_and_straight(rank, n, phase, saved):
     out = {}
     for alg, opts in GLOO_RESUME.items():
-        cfg = {"algorithm": alg, "lr": 0.05, "rounds": 9, "options": opts, "topology": "random"}
+        cfg = {"algorithm": alg, "lr": 0.05, "rounds": 9, "options": opts, "topology": "random-varying"}
         if phase == "straight":
             out[alg] = least_squares_run(rank, n, cfg)["snapshots"]
         elif phase == "first":  # stop in the middle of a round, keep what a user would save

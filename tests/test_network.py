@@ -26,7 +26,7 @@ def _zero_gradient_mixing(rank, n, kind, rounds):
     return start, torch.stack(trajectory)
 
 
-@pytest.mark.parametrize("kind", ["ring", "random"])
+@pytest.mark.parametrize("kind", ["ring", "random-varying"])
 def test_pure_mixing_reaches_exact_average_and_preserves_it(kind):
     n = 5
     results = run_group(_zero_gradient_mixing, n, kind, 150)

@@ -20,7 +20,7 @@ RESUME_CASES = {
 def _interrupted_and_straight(rank, n, phase, saved):
     out = {}
     for alg, opts in RESUME_CASES.items():
-        cfg = {"algorithm": alg, "lr": 0.05, "rounds": 9, "options": opts, "topology": "random"}
+        cfg = {"algorithm": alg, "lr": 0.05, "rounds": 9, "options": opts, "topology": "random-varying"}
         if phase == "straight":
             out[alg] = least_squares_run(rank, n, cfg)["snapshots"][-1]
         elif phase == "first":

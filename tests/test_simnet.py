@@ -44,7 +44,7 @@ def _gloo(rank, n, kind):
                                              "topology": kind}) for alg, opts in CASES.items()}
 
 
-@pytest.mark.parametrize("kind", ["ring", "random"])
+@pytest.mark.parametrize("kind", ["ring", "random-varying"])
 def test_sim_and_gloo_backends_give_the_same_trajectories_and_bytes(kind):
     gloo = run_group(_gloo, N, kind, timeout=120)
     for alg, opts in CASES.items():

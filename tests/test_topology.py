@@ -7,6 +7,8 @@ import networkx as nx
 import numpy as np
 import pytest
 
+import cocol_dist.topology as cd_topology
+
 from cocol_dist.topology import (
     Resampled,
     Static,
@@ -531,3 +533,39 @@ def test_check_graph_connectivity():
 
 def test_error_is_value_error():
     assert issubclass(TopologyError, ValueError)
+
+
+# ---------------------------------------------------------------- topologies by name
+
+
+# λ₂ = 1 is unattainable for one robot, and two robots have λ₂ 0 or 2, so the random ones start at 3.
+@pytest.mark.parametrize("name,n", [(name, n) for name in cd_topology.TOPOLOGIES for n in (1, 2, 7, 12)
+                                    if n >= 3 or not name.startswith("random")])
+def test_every_named_topology_is_valid_and_deterministic(name, n):
+    built = cd_topology.from_name(name, n, seed=4)
+    schedule = as_schedule(built)
+    assert schedule.time_varying == (name == "random-varying")
+    for r in range(3):
+        check_graph(schedule(r), n)
+        assert graph_hash(schedule(r)) == graph_hash(as_schedule(cd_topology.from_name(name, n, seed=4))(r))
+
+
+def test_named_shapes():
+    assert edge_set(cd_topology.from_name("star", 5)) == {(0, 1), (0, 2), (0, 3), (0, 4)}
+    assert edge_set(cd_topology.from_name("line", 4)) == {(0, 1), (1, 2), (2, 3)}
+    assert edge_set(cd_topology.from_name("grid", 6)) == {(0, 1), (1, 2), (3, 4), (4, 5), (0, 3), (1, 4), (2, 5)}
+    assert edge_set(cd_topology.from_name("grid", 5)) == edge_set(cd_topology.from_name("line", 5))  # prime
+    assert edge_set(cd_topology.from_name("ring", 6)) == edge_set(ring(6))
+
+
+def test_random_is_static_and_random_varying_is_redrawn():
+    static = cd_topology.from_name("random", 10, seed=3)
+    assert edge_set(static) == edge_set(random_geometric(10, fiedler=1.0, tol=0.01, seed=3))
+    varying = cd_topology.from_name("random-varying", 10, seed=3)
+    assert len({graph_hash(varying(r)) for r in range(4)}) > 1
+    assert all(abs(algebraic_connectivity(varying(r)) - 1.0) <= 0.01 for r in range(4))
+
+
+def test_unknown_topology_name_lists_the_valid_ones():
+    with pytest.raises(TopologyError, match=r"unknown topology 'disk'; valid names: ring, complete, .*random-varying"):
+        cd_topology.from_name("disk", 4)

@@ -8,13 +8,8 @@ from cocol_dist.quadratic import LeastSquares
 
 
 def make_topology(kind, n, seed=0):
-    if kind == "ring":
-        return cd.topology.ring(n)
-    if kind == "random":  # a fresh random geometric graph every round
-        return cd.topology.random_geometric_schedule(n, fiedler=1.0, tol=0.05, seed=seed)
-    if kind == "complete":
-        return cd.topology.complete(n)
-    raise ValueError(kind)
+    """The library's topology of that name (``cd.topology.TOPOLOGIES``), so the tests use what users get."""
+    return cd.topology.from_name(kind, n, seed)
 
 
 def least_squares_run(rank, n, cfg):

@@ -25,7 +25,7 @@ def _run_all(rank, n, topology):
             for alg in MESSAGES}
 
 
-@pytest.mark.parametrize("topology", ["ring", "random"])
+@pytest.mark.parametrize("topology", ["ring", "random-varying"])
 def test_counters_match_the_analytic_count(topology):
     results = run_group(_run_all, N, topology, timeout=120)
     for alg, (later, first) in MESSAGES.items():
@@ -50,5 +50,5 @@ def test_counters_match_the_analytic_count(topology):
             assert sum(s["bytes_sent_to"].values()) == expected
             assert s["header_bytes_sent"] == expected - payload
             assert s["monitor"]["bytes_sent"] == 0
-    if topology == "random":  # the schedule really changed the neighbourhoods
+    if topology == "random-varying":  # the schedule really changed the neighbourhoods
         assert len({tuple(nb) for nb in results[0]["cocol"]["neighbors"]}) > 1

@@ -25,7 +25,7 @@ def _all_algorithms(rank, n, topology):
             for alg, opts in CONFIGS.items()}
 
 
-@pytest.mark.parametrize("topology", ["ring", "random"])
+@pytest.mark.parametrize("topology", ["ring", "random-varying"])
 def test_tracking_methods_reach_the_global_minimizer_and_dsgd_does_not(topology):
     results = run_group(_all_algorithms, N, topology, timeout=150)
     theta_star = results[0]["cocol"]["optimum"]
@@ -35,7 +35,7 @@ def test_tracking_methods_reach_the_global_minimizer_and_dsgd_does_not(topology)
         if alg == "dsgd":
             # heterogeneity bias: DSGD gets closer but stalls far from θ*
             assert 1e-2 < max(gaps) < start_gap, (alg, gaps)
-            if topology == "random":
+            if topology == "random-varying":
                 continue  # a graph that changes every round moves DSGD's biased point every round
             # on a static graph it has stopped moving: a fixed point that is not θ*
             last, before = results[0][alg]["snapshots"][-1], results[0][alg]["snapshots"][-50]

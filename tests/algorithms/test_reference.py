@@ -108,7 +108,7 @@ def _run_cases(rank, n, kind):
             for alg, opts in CASES.items()}
 
 
-@pytest.mark.parametrize("kind", ["ring", "random"])
+@pytest.mark.parametrize("kind", ["ring", "random-varying"])
 def test_multiprocess_trajectories_match_the_equations(kind):
     results = run_group(_run_cases, N, kind, timeout=120)
     problem = LeastSquares.random(N)

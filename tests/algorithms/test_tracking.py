@@ -11,7 +11,7 @@ N = 5
 def _run(rank, n, algorithm, state, options, closure):
     return least_squares_run(rank, n, {"algorithm": algorithm, "lr": 0.2, "rounds": 12, "options": options,
                                        "snapshot_state": state, "snapshot_every_step": True, "closure": closure,
-                                       "topology": "random"})
+                                       "topology": "random-varying"})
 
 
 @pytest.mark.parametrize("algorithm,tracker,gradient,options,closure", [
