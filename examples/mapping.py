@@ -20,8 +20,8 @@ lidar scans are computed once per plan, path and lidar settings and cached in ~/
 Writes the run directory (config.json, log.jsonl, models/, floorplan.png, trajectories/);
 `cocol-dist report RUN...` plots runs and `cocol-dist maps RUN...` draws the robots' maps.
 """
-from cocol_dist.runner import run
+from cocol_dist.runner import main
 from cocol_dist.tasks.mapping import MappingTask
 
 if __name__ == "__main__":
-    run(MappingTask())
+    main(MappingTask())

@@ -12,8 +12,8 @@ heuristic prey in mpe2's simple_tag (the paper's §V-C).
 Logs reward (the mean episodic reward of the predator team) against env_steps and bytes in the common
 JSONL format; `cocol-dist report RUN...` plots reward vs environment steps with a band over seeds.
 """
-from cocol_dist.runner import run
+from cocol_dist.runner import main
 from cocol_dist.tasks.marl import MARLTask
 
 if __name__ == "__main__":
-    run(MARLTask())
+    main(MARLTask())

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 import cocol_dist as cd
 from cocol_dist import launcher
 from cocol_dist.cli import main
+from cocol_dist.errors import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = str(ROOT / "examples" / "quadratic.py")
@@ -346,7 +347,7 @@ def test_the_quadratic_demo_under_torchrun_prints_its_distances_and_its_timings(
 
 def test_the_quadratic_demos_bad_flags_are_one_line(capsys):
     demo = _demo_module()
-    with pytest.raises(SystemExit, match=r"argument --lr: expected a finite number, got 'nan'"):
+    with pytest.raises(UsageError, match=r"argument --lr: expected a finite number, got 'nan'"):
         demo.build_parser().parse_args(["--lr", "nan"])
     with pytest.raises(SystemExit, match="--rounds must be >= 0, --dim and --print-every >= 1"):
         demo.check(demo.build_parser().parse_args(["--rounds", "-1"]))

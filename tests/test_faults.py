@@ -13,6 +13,7 @@ import torch
 
 import cocol_dist as cd
 from cocol_dist import runner
+from cocol_dist.errors import UsageError
 from cocol_dist.tasks.mnist import MNISTTask
 from harness import run_group
 from synthetic import write_mnist_test_set
@@ -109,7 +110,7 @@ def test_resume_refuses_a_checkpoint_of_another_configuration(mnist_dir, tmp_pat
     out = str(tmp_path / "r")
     base = _flags(mnist_dir, out, rounds=10)[1:] + ["--backend", "sim", "--robots", "3"]
     runner.run(MNISTTask(), base)
-    with pytest.raises(SystemExit, match=r"another configuration \(differs in: algorithm"):
+    with pytest.raises(UsageError, match=r"another configuration \(differs in: algorithm"):
         runner.run(MNISTTask(), [a if a != "cocol" else "dinno" for a in base])
 
 
@@ -161,7 +162,7 @@ def test_link_failure_flag_cuts_the_traffic_and_training_goes_on(mnist_dir, tmp_
 def test_bad_run_flags_end_with_one_line(mnist_dir, tmp_path, extra, text):
     argv = ["--backend", "sim", "--robots", "3", "--split", "iid", "--data-dir", mnist_dir, "--no-progress",
             "--out", str(tmp_path / "x"), "--rounds", "2"] + extra
-    with pytest.raises(SystemExit, match=text.replace("[", r"\[").replace(")", r"\)")):
+    with pytest.raises(UsageError, match=text.replace("[", r"\[").replace(")", r"\)")):
         runner.run(MNISTTask(), argv)
 
 
@@ -170,7 +171,7 @@ def test_an_existing_run_directory_is_never_overwritten(mnist_dir, tmp_path):
             "--rounds", "2", "--out", str(tmp_path / "x")]
     runner.run(MNISTTask(), argv)
     before = open(tmp_path / "x" / "log.jsonl").read()
-    with pytest.raises(SystemExit, match="already holds a run; choose another --out or pass --resume"):
+    with pytest.raises(UsageError, match="already holds a run; choose another --out or pass --resume"):
         runner.run(MNISTTask(), argv)
     assert open(tmp_path / "x" / "log.jsonl").read() == before
 
@@ -181,10 +182,8 @@ def test_resume_without_a_common_checkpoint_is_named(mnist_dir, tmp_path):
     team = os.path.join(out, "checkpoints", "team")
     for f in os.listdir(team):
         os.rename(os.path.join(team, f), os.path.join(team, f.replace("round", "round9")))  # a round nobody has
-    session = runner.Session.__new__(runner.Session)
-    session.checkpoints = runner.Checkpoints(out, "team")
-    with pytest.raises(SystemExit, match="the robots have no common checkpoint"):
-        session.checkpoints.load(5)
+    with pytest.raises(UsageError, match="the robots have no common checkpoint"):
+        runner.Checkpoints(out, "team").load(5, config={})
 
 
 def test_non_finite_training_loss_stops_with_rank_and_round(mnist_dir, tmp_path):
@@ -210,7 +209,7 @@ def test_a_setup_error_on_one_robot_stops_every_robot_at_once_with_its_message(m
     assert time.monotonic() - t0 < 45  # far below the 60 s a waiting robot would need to give up
     assert sorted(errors) == [0, 1, 2]
     for name, msg in errors.values():
-        assert name == "SystemExit" and msg.startswith(f"error: no MNIST files in {tmp_path / 'nowhere'}"), msg
+        assert name == "UsageError" and msg.startswith(f"no MNIST files in {tmp_path / 'nowhere'}"), msg
 
 
 def test_a_failed_required_download_on_rank_0_does_not_leave_the_others_waiting(tmp_path, monkeypatch):
@@ -229,7 +228,7 @@ def test_a_failed_required_download_on_rank_0_does_not_leave_the_others_waiting(
     assert time.monotonic() - t0 < 45
     assert sorted(errors) == [0, 1, 2]
     for name, msg in errors.values():
-        assert name == "SystemExit" and msg.startswith("error: could not download"), msg
+        assert name == "UsageError" and msg.startswith("could not download"), msg
 
 
 # -- messages that are not what the receiver expects (real gloo, a sender that writes a bad header) ------
@@ -393,4 +392,4 @@ def test_an_unexpected_setup_exception_keeps_its_traceback_and_the_others_name_t
     assert time.monotonic() - t0 < 45
     assert errors[1] == ("RuntimeError", "sensor driver crashed\nsecond line of detail")  # the original exception
     for r in (0, 2):
-        assert errors[r] == ("SystemExit", "error: rank 1 failed during setup: RuntimeError: sensor driver crashed")
+        assert errors[r] == ("UsageError", "rank 1 failed during setup: RuntimeError: sensor driver crashed")

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from cocol_dist import runner, runtime
+from cocol_dist.errors import UsageError
 from cocol_dist.tasks.mnist import MNISTTask
 from synthetic import write_mnist_test_set
 
@@ -64,13 +65,13 @@ def test_every_optimizer_and_compression_flag_reaches_the_optimizer_under_its_ow
     parser = runner.build_parser(MNISTTask())
     groups = [g for g in parser._action_groups if g.title.startswith(("optimizer", "compression"))]
     assert len(groups) == 2
-    assert runner._OPTIMIZER_FLAGS == tuple(a.dest for g in groups for a in g._group_actions)
+    assert runner.OPTIMIZER_FLAGS == tuple(a.dest for g in groups for a in g._group_actions)
     args = parser.parse_args(["--algorithm", "cocol", "--mu", "0.25", "--compression", "qsgd:8",
                               "--consensus-step", "0.5", "--tracking-gradient", "fresh"])
     cfg = runner.optimizer_config(MNISTTask(), args)
     assert (cfg["mu"], cfg["compression"], cfg["consensus_step"], cfg["tracking_gradient"]) == (
         0.25, "qsgd:8", 0.5, "fresh")
-    with pytest.raises(SystemExit, match="--rho-scaling does not apply to --algorithm cocol"):
+    with pytest.raises(UsageError, match="--rho-scaling does not apply to --algorithm cocol"):
         runner.optimizer_config(MNISTTask(), parser.parse_args(["--rho-scaling", "2"]))
 
 
@@ -80,7 +81,7 @@ def test_every_float_flag_refuses_nan_and_inf_by_name():
     assert {"--lr", "--mu", "--timeout", "--link-failure"} <= {a.option_strings[0] for a in floats}
     for action in floats:  # every float flag, including ones added after this test was written
         for bad in ("nan", "inf"):
-            with pytest.raises(SystemExit, match=rf"argument {action.option_strings[0]}: expected a finite number, "
+            with pytest.raises(UsageError, match=rf"argument {action.option_strings[0]}: expected a finite number, "
                                                  rf"got '{bad}' \(see mnist.py --help\)"):
                 parser.parse_args([action.option_strings[0], bad])
 
@@ -125,8 +126,8 @@ def test_bad_flags_end_every_rank_before_the_group_starts_one_line_from_rank_0(m
 def test_the_centralized_reference_checks_its_flags_too(mnist_dir):
     parser = runner.build_parser(MNISTTask())
     for argv, text in ((["--lr", "0"], "lr must be a positive number, got 0.0"),
-                       (["--local-steps", "0"], "--local-steps must be an integer >= 1, got 0")):
-        with pytest.raises(SystemExit, match=text):
+                       (["--local-steps", "0"], "centralized: local_steps must be an integer >= 1, got 0")):
+        with pytest.raises(UsageError, match=text):
             runner.check_flags(MNISTTask(), parser.parse_args(["--algorithm", "centralized", "--data-dir", mnist_dir]
                                                               + argv))
 
@@ -138,7 +139,7 @@ def test_a_run_directory_that_holds_a_run_is_refused_before_the_group_starts(mon
     monkeypatch.setenv("WORLD_SIZE", "3")
     monkeypatch.setenv("RANK", "2")  # not only rank 0, which writes the log, refuses it
     args = runner.build_parser(MNISTTask()).parse_args(["--data-dir", mnist_dir, "--split", "iid", "--out", str(out)])
-    with pytest.raises(SystemExit, match="log.jsonl already holds a run; choose another --out or pass --resume"):
+    with pytest.raises(UsageError, match="log.jsonl already holds a run; choose another --out or pass --resume"):
         runner.check_flags(MNISTTask(), args)
     args.resume = True
     assert runner.check_flags(MNISTTask(), args) == []

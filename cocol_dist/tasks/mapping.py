@@ -35,7 +35,7 @@ import hashlib
 import math
 import os
 from dataclasses import dataclass
-from typing import List, Optional
+from typing import TYPE_CHECKING, Dict, List, Optional
 
 import networkx as nx
 import numpy as np
@@ -44,8 +44,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from .. import topology as topo
-from ..runner import CENTRALIZED, Robot, Task
+from ..errors import UsageError
+from ..training.task import CENTRALIZED, Robot, Task
 from ..team import StackedModel
+
+if TYPE_CHECKING:
+    from ..data.floorplan import DensityFunction, FloorPlan
 
 CENTRALIZED_ROBOTS = 7          # paths generated for the centralized reference (the paper's team)
 PAPER_LONG_SIDE = 2167          # pixels of the paper's plan's long side (experiment-spec §4.1)
@@ -138,27 +142,40 @@ class FourierNet(nn.Module):
         return self.net(xy * self.input_scale).squeeze(-1)
 
 
+class Route:
+    """Where one robot stands at each round: pose p(k) = (W − 1 + k·s) mod M of its M interpolated
+    poses (W = the window, at most M; s = scans per round). The robot's data window (`ScanStream`) and
+    the team's graph (`_Positions`) both read the pose from here, so they cannot drift apart."""
+
+    def __init__(self, poses: np.ndarray, window: int, scans_per_round: int):
+        self.poses = poses  # (M, 2) world positions along the closed loop
+        self.window, self.scans_per_round = min(window, len(poses)), scans_per_round
+
+    def index(self, round: int) -> int:
+        return (self.window - 1 + round * self.scans_per_round) % len(self.poses)
+
+    def position(self, round: int) -> np.ndarray:
+        return self.poses[self.index(round)]
+
+
 class ScanStream:
     """One robot's scans along its loop and the sliding window of the latest `window` of them.
 
-    `move_to(k)` puts the robot at pose p(k); `next()` draws `batch_size` labelled points uniformly
-    from the window (seeded; the generator state is checkpointed, the position follows from k)."""
+    `move_to(k)` puts the robot at pose p(k) of its `Route`; `next()` draws `batch_size` labelled points
+    uniformly from the window (seeded; the generator state is checkpointed, the position follows from k)."""
 
     def __init__(self, poses: np.ndarray, scans: torch.Tensor, window: int, scans_per_round: int,
                  batch_size: int, seed: int):
-        self.poses, self.scans = poses, scans  # (M, 2) world positions, (M, points, 3) rows x, y, label
-        self.window, self.scans_per_round, self.batch_size = min(window, len(poses)), scans_per_round, batch_size
+        self.route, self.scans = Route(poses, window, scans_per_round), scans  # scans: (M, points, 3) x, y, label
+        self.poses, self.window, self.batch_size = poses, self.route.window, batch_size
         self.generator = torch.Generator().manual_seed(seed)
-        self.index = self.pose_index(0)
-
-    def pose_index(self, round: int) -> int:
-        return (self.window - 1 + round * self.scans_per_round) % len(self.poses)
+        self.index = self.route.index(0)
 
     def move_to(self, round: int) -> None:
-        self.index = self.pose_index(round)
+        self.index = self.route.index(round)
 
     def position(self, round: Optional[int] = None) -> np.ndarray:
-        return self.poses[self.index if round is None else self.pose_index(round)]
+        return self.poses[self.index] if round is None else self.route.position(round)
 
     def next(self):
         points = self.scans.shape[1]
@@ -189,6 +206,8 @@ class World:
     describe: dict
     plan_key: str = ""             # hash of the ground truth (the scan cache's key)
     scan_cache: Optional[str] = None
+    plan: Optional["FloorPlan"] = None   # the plan and the robots' waypoints, written beside a run
+    waypoints: Optional[List[np.ndarray]] = None
 
     def to(self, device) -> "World":
         self.mesh_xy, self.val_xy, self.val_labels = (t.to(device) for t in (self.mesh_xy, self.val_xy,
@@ -241,9 +260,11 @@ class MappingTask(Task):
     default_rounds = 1000
     default_eval_every = 50
     default_topology = "disk"
-    topologies = ("disk",)
-    topology_help = {"disk": "the disk graph of the robots' current positions (--comm-radius), every round"}
+    topologies = {"disk": "the disk graph of the robots' current positions (--comm-radius), every round"}
     sim_batching = "loop"
+
+    def __init__(self):
+        self._paths: Dict[tuple, Paths] = {}  # paths() of each configuration, shared by graph and data
 
     def add_arguments(self, g):
         g.add_argument("--floorplan", default=None,
@@ -289,7 +310,7 @@ class MappingTask(Task):
         if args.schedule_rounds is None:
             return
         if args.schedule_rounds < args.rounds:
-            raise SystemExit(f"error: --schedule-rounds {args.schedule_rounds} is shorter than --rounds {args.rounds}")
+            raise UsageError(f"--schedule-rounds {args.schedule_rounds} is shorter than --rounds {args.rounds}")
         if args.algorithm != CENTRALIZED and args.algorithm not in self._algorithms():
             return
         defaults = self.algorithm_defaults(args.algorithm)
@@ -320,9 +341,13 @@ class MappingTask(Task):
         }[algorithm]
 
     # -- the world ----------------------------------------------------------------------------------
-    def world(self, cfg: dict, robots: int) -> World:
-        """Plan, paths, scans' simulator, evaluation grid and validation scans (identical on every rank)."""
-        from ..data import floorplan as fp, lidar as ld, trajectories as tr
+    def paths(self, cfg: dict, robots: int) -> "Paths":
+        """The plan and every robot's interpolated path (identical on every rank), computed once per
+        configuration: the graph (`topology`) and the data (`world`) are built from the same poses."""
+        from ..data import floorplan as fp, trajectories as tr
+        key = tuple(repr(cfg.get(k)) for k in _PATH_FLAGS) + (robots,)
+        if key in self._paths:
+            return self._paths[key]
         try:
             if cfg["floorplan"]:
                 plan = fp.FloorPlan(fp.load_floorplan(cfg["floorplan"]))
@@ -342,19 +367,34 @@ class MappingTask(Task):
                                                      points_per_segment=cfg["points_per_segment"])
                 paths = f"generated ({cfg['scenario']} heterogeneity, seed {cfg['plan_seed']})"
         except (ValueError, OSError) as exc:
-            raise SystemExit(f"error: {exc}") from None
+            raise UsageError(str(exc)) from None
         occupancy = plan.occupancy
         density = fp.density_function(occupancy)
-        lidar = ld.Lidar2D(density)
         poses = []
         for i, w in enumerate(waypoints):
             path = tr.interpolate(fp.normalized_to_world(w, occupancy.shape), cfg["points_per_segment"])
             blocked = density(path[:, 0], path[:, 1]) >= 0.5
             if blocked.any():
                 k = int(np.argmax(blocked))
-                raise SystemExit(f"error: robot {i}'s path enters a wall at pose {k} "
+                raise UsageError(f"robot {i}'s path enters a wall at pose {k} "
                                  f"({path[k, 0]:.1f}, {path[k, 1]:.1f}); fix its waypoints ({i + 1}.npy)")
             poses.append(path)
+        radius = cfg["comm_radius"] * math.hypot(*occupancy.shape)
+        positions = _Positions(poses, cfg["window"], cfg["scans_per_round"])
+        self._paths[key] = Paths(plan, waypoints, density, poses, _DiskSchedule(positions, radius),
+                                 f"{source}; paths: {paths}")
+        return self._paths[key]
+
+    def topology(self, cfg, n):
+        """--topology disk: round k's graph is the disk graph of the robots' positions at round k."""
+        return self.paths(cfg, n).disk
+
+    def world(self, cfg: dict, robots: int) -> World:
+        """Plan, paths, scans' simulator, evaluation grid and validation scans (identical on every rank)."""
+        from ..data import floorplan as fp, lidar as ld
+        layout = self.paths(cfg, robots)
+        occupancy, poses = layout.plan.occupancy, layout.poses
+        lidar = ld.Lidar2D(layout.density)
         xs, ys = fp.grid_axes(occupancy.shape)
         stride = _stride(occupancy.shape)
         gx, gy = np.meshgrid(xs[::stride], ys[::stride])
@@ -364,19 +404,17 @@ class MappingTask(Task):
         scan_cache = None if str(cfg.get("scan_cache", "none")).lower() in ("", "none") else cfg["scan_cache"]
         val = cached_scans(lidar, ld.random_free_poses(occupancy, cfg["val_scans"], rng), plan_key,
                            scan_cache).reshape(-1, 3)
-        diagonal = math.hypot(*occupancy.shape)
-        describe = {"source": f"{source}; paths: {paths}", "plan_shape": list(occupancy.shape),
+        describe = {"source": layout.source, "plan_shape": list(occupancy.shape),
                     "free_fraction": float((occupancy < 0.5).mean()), "poses_per_robot": [len(p) for p in poses],
                     "window": cfg["window"], "scans_per_round": cfg["scans_per_round"],
                     "batch_size": cfg["batch_size"], "validation_points": int(len(val)),
                     "grid": list(gx.shape), "grid_stride": stride,
-                    "comm_radius_px": cfg["comm_radius"] * diagonal}
-        self._plan, self._waypoints = plan, waypoints
+                    "comm_radius_px": layout.disk.radius}
         return World(occupancy=occupancy, poses=poses, lidar=lidar, mesh_xy=mesh_xy,
                      mesh_truth=occupancy[::stride, ::stride].astype(np.float64),
                      val_xy=val[:, :2].contiguous(), val_labels=val[:, 2].contiguous(),
-                     radius=cfg["comm_radius"] * diagonal, describe=describe, plan_key=plan_key,
-                     scan_cache=scan_cache)
+                     radius=layout.disk.radius, describe=describe, plan_key=plan_key,
+                     scan_cache=scan_cache, plan=layout.plan, waypoints=layout.waypoints)
 
     def _streams(self, cfg, world, robots: List[int], device="cpu") -> List[ScanStream]:
         out = []
@@ -391,10 +429,10 @@ class MappingTask(Task):
         device = torch.device(cfg.get("device") or "cpu")
         if device.type != "cpu":
             if cfg.get("backend", "gloo") == "gloo" and cfg["algorithm"] != CENTRALIZED:
-                raise SystemExit(f"error: --device {device} needs --backend sim (or --algorithm centralized): "
+                raise UsageError(f"--device {device} needs --backend sim (or --algorithm centralized): "
                                  "gloo robots exchange CPU tensors")
             if device.type == "cuda" and not torch.cuda.is_available():
-                raise SystemExit(f"error: --device {device}: torch finds no CUDA device on this machine")
+                raise UsageError(f"--device {device}: torch finds no CUDA device on this machine")
         return device
 
     def _model(self, world):
@@ -403,13 +441,8 @@ class MappingTask(Task):
     def _evaluate(self, model, world):
         return evaluate_models(lambda xy: model(xy).unsqueeze(0), world)[0]
 
-    def topology(self, cfg, n):
-        return self._disk
-
-    def _common(self, cfg, world, n, movers):
-        """Topology, outputs written by rank 0, and the per-round hook shared by robot() and team()."""
-        positions = _Positions(world.poses, cfg["window"], cfg["scans_per_round"])
-        self._disk = _DiskSchedule(positions, world.radius)
+    def _common(self, cfg, n, movers):
+        """The per-round hook and the graph's log fields, shared by robot() and team()."""
         state = {"round": 0}
 
         def begin_round(k):
@@ -420,19 +453,26 @@ class MappingTask(Task):
         if cfg["topology"] != "disk":
             return begin_round, None  # the graph facts below describe the disk graph only
 
+        disk = self.topology(cfg, n)
+
         def log_fields():
             k = state["round"]
-            graph = self._disk(k)
+            graph = disk(k)
             return {"graph_edges": graph.number_of_edges(), "graph_connected": bool(nx.is_connected(graph)),
-                    "disconnected_rounds": self._disk.disconnected_before(k + 1)}
+                    "disconnected_rounds": disk.disconnected_before(k + 1)}
         return begin_round, log_fields
 
-    def _write_world(self, out_dir: str) -> None:
-        """Save the plan (PNG) and the waypoints (1.npy … N.npy) beside the run, so any run can be
+    @staticmethod
+    def _writer(world: World):
+        """Saves the plan (PNG) and the waypoints (1.npy … N.npy) beside the run, so any run can be
         replayed and its maps drawn later (rank 0, once)."""
         from ..data import floorplan as fp, trajectories as tr
-        fp.save_floorplan(self._plan.occupancy, os.path.join(out_dir, "floorplan.png"))
-        tr.save_waypoints(self._waypoints, os.path.join(out_dir, "trajectories"))
+
+        def write(out_dir: str) -> None:
+            assert world.plan is not None and world.waypoints is not None  # world() sets both
+            fp.save_floorplan(world.plan.occupancy, os.path.join(out_dir, "floorplan.png"))
+            tr.save_waypoints(world.waypoints, os.path.join(out_dir, "trajectories"))
+        return write
 
     def robot(self, cfg, rank, n):
         centralized = cfg["algorithm"] == CENTRALIZED
@@ -443,7 +483,7 @@ class MappingTask(Task):
         world.to(device)
         streams = self._streams(cfg, world, range(len(world.poses)) if centralized else [rank], device)
         model = self._model(world).to(device)
-        begin_round, log_fields = self._common(cfg, world, n, streams)
+        begin_round, log_fields = self._common(cfg, n, streams)
 
         def next_loss():
             # centralized: one batch from every robot's window per step, pooled (the paper's notebook)
@@ -451,7 +491,7 @@ class MappingTask(Task):
             return F.binary_cross_entropy(model(torch.cat(xs)), torch.cat(ys))
 
         return Robot(model=model, next_loss=next_loss, evaluate=lambda: self._evaluate(model, world),
-                     describe=world.describe, begin_round=begin_round, write_files=self._write_world,
+                     describe=world.describe, begin_round=begin_round, write_files=self._writer(world),
                      log_fields=None if centralized else log_fields,
                      state=lambda: [s.state() for s in streams],
                      load_state=lambda states: [s.load_state(x) for s, x in zip(streams, states)])
@@ -462,7 +502,7 @@ class MappingTask(Task):
         streams = self._streams(cfg, world, range(n), device)
         template = self._model(world).to(device)
         model = StackedModel(template, n, vectorize=vectorize)
-        begin_round, log_fields = self._common(cfg, world, n, streams)
+        begin_round, log_fields = self._common(cfg, n, streams)
 
         def next_loss():
             xs, ys = zip(*(s.next() for s in streams))
@@ -476,19 +516,34 @@ class MappingTask(Task):
         return Robot(model=model, next_loss=next_loss, evaluate=evaluate, describe=world.describe,
                      save=lambda i: {k: v.cpu() for k, v in model.robot_state_dict(i).items()},
                      begin_round=begin_round, log_fields=log_fields,
-                     write_files=self._write_world,
+                     write_files=self._writer(world),
                      state=lambda: [s.state() for s in streams],
                      load_state=lambda states: [s.load_state(x) for s, x in zip(streams, states)])
 
 
 class _Positions:
-    """Every robot's position at any round, from the interpolated paths alone (no communication)."""
+    """Every robot's position at any round, from its `Route` alone (no communication)."""
 
     def __init__(self, poses, window: int, scans_per_round: int):
-        self.poses, self.window, self.step = poses, window, scans_per_round
+        self.routes = [Route(p, window, scans_per_round) for p in poses]
 
     def __call__(self, round: int) -> np.ndarray:
-        return np.stack([p[(min(self.window, len(p)) - 1 + round * self.step) % len(p)] for p in self.poses])
+        return np.stack([r.position(round) for r in self.routes])
+
+
+@dataclass
+class Paths:
+    """The plan, every robot's waypoints and interpolated path, and the disk graph they give each round."""
+    plan: "FloorPlan"
+    waypoints: List[np.ndarray]
+    density: "DensityFunction"
+    poses: List[np.ndarray]
+    disk: "_DiskSchedule"
+    source: str
+
+
+_PATH_FLAGS = ("floorplan", "border", "plan_seed", "plan_size", "trajectories", "scenario", "scans_per_robot",
+               "points_per_segment", "window", "scans_per_round", "comm_radius")
 
 
 class _DiskSchedule(topo.TimeVarying):
@@ -525,7 +580,7 @@ def load_run_world(run_dir: str):
     """(config, World, task) of a run directory, rebuilt from the plan and waypoints it saved (or of a
     directory `cocol-dist floorplan` wrote: floorplan.png and trajectories/, default settings)."""
     import json
-    from ..runner import build_parser
+    from ..training.flags import build_parser
     config = os.path.join(run_dir, "config.json")
     if os.path.exists(config):
         with open(config) as f:

@@ -58,7 +58,8 @@ from ..algorithms import ALGORITHMS
 from ..network import ENVIRONMENT, CommunicationError
 from ..rl import ppo
 from ..rounds import RoundPlanner
-from ..runner import CENTRALIZED, Robot, Task
+from ..errors import UsageError
+from ..training.task import CENTRALIZED, Robot, Task
 
 ENVIRONMENT_CHANNEL = 3_000_000   # message channel of the action exchange (apart from optimizers')
 CENTRALIZED_EPOCHS = 10          # the paper's centralized main.py
@@ -234,30 +235,33 @@ class MARLTask(Task):
         alg = args.algorithm
         if _epochs_are_local_steps(alg):
             if args.epochs is not None:
-                raise SystemExit(f"error: --epochs does not apply to {alg}: its PPO epochs are --local-steps")
+                raise UsageError(f"--epochs does not apply to {alg}: its PPO epochs are --local-steps")
             return args.local_steps or self.algorithm_defaults(alg)["local_steps"]
         return args.epochs or ppo.EPOCHS
 
+    def instead_of_training(self, args):
+        """--watch RUN_DIR: render one episode of that run's saved policies; returns the video's path."""
+        if not args.watch:
+            return None
+        return watch(args.watch, args.video or os.path.join(args.watch, "episode.gif"), seed=args.seed,
+                     episode_steps=args.episode_steps, envs=args.envs)
+
     def configure(self, args):
-        if args.watch:
-            watch(args.watch, args.video or os.path.join(args.watch, "episode.gif"), seed=args.seed,
-                  episode_steps=args.episode_steps, envs=args.envs)
-            raise SystemExit(0)
         if args.backend != "gloo":
             from ..envs.predator_prey import NUM_PREDATORS
             if args.robots not in (None, NUM_PREDATORS):
-                raise SystemExit(f"error: predator-prey has {NUM_PREDATORS} predators: --backend sim needs --robots "
+                raise UsageError(f"predator-prey has {NUM_PREDATORS} predators: --backend sim needs --robots "
                                  f"{NUM_PREDATORS}, got {args.robots}")
             args.robots = NUM_PREDATORS
             if args.sim_batching != "loop":
-                raise SystemExit("error: the MARL team evaluates its robots' PPO losses one after another "
+                raise UsageError("the MARL team evaluates its robots' PPO losses one after another "
                                  "(--sim-batching loop)")
         if args.rounds is not None:
-            raise SystemExit("error: the MARL example counts --iterations (rollouts), not --rounds")
+            raise UsageError("the MARL example counts --iterations (rollouts), not --rounds")
         if min(args.iterations, args.episodes, args.episode_steps, args.log_every) < 1 or (args.epochs or 1) < 1:
-            raise SystemExit("error: --iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1")
+            raise UsageError("--iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1")
         if args.envs < 0 or (args.envs and args.episodes % args.envs):
-            raise SystemExit(f"error: --episodes ({args.episodes}) must be a multiple of --envs ({args.envs}), "
+            raise UsageError(f"--episodes ({args.episodes}) must be a multiple of --envs ({args.envs}), "
                              "and --envs >= 0")
         args.epochs = self.epochs(args)  # resolved once; the run's config records it
         per = rounds_per_iteration(args.algorithm, args.epochs)
@@ -269,7 +273,7 @@ class MARLTask(Task):
         from ..envs.predator_prey import NUM_PREDATORS
         centralized = cfg["algorithm"] == CENTRALIZED
         if not centralized and n != NUM_PREDATORS:
-            raise SystemExit(f"error: predator-prey has {NUM_PREDATORS} predators: start "
+            raise UsageError(f"predator-prey has {NUM_PREDATORS} predators: start "
                              f"{NUM_PREDATORS} processes (torchrun --nproc_per_node {NUM_PREDATORS}), got {n}")
         from ..optimizer import default_network
         model = ActorCritic()
@@ -410,7 +414,7 @@ def load_actors(run_dir: str):
     files = sorted(f for f in os.listdir(models) if f.startswith("robot") and f.endswith(".pt")) \
         if os.path.isdir(models) else []
     if not files:
-        raise SystemExit(f"error: {models} holds no robot<i>.pt: did the run finish?")
+        raise UsageError(f"{models} holds no robot<i>.pt: did the run finish?")
     actors = []
     for f in files:
         model = ActorCritic()
@@ -419,7 +423,7 @@ def load_actors(run_dir: str):
     if len(actors) == 1:
         return actors[0]
     if len(actors) != NUM_PREDATORS:
-        raise SystemExit(f"error: {models} holds {len(actors)} robots; predator-prey needs {NUM_PREDATORS} (or 1)")
+        raise UsageError(f"{models} holds {len(actors)} robots; predator-prey needs {NUM_PREDATORS} (or 1)")
     return actors
 
 

@@ -11,7 +11,8 @@ from torch import nn
 
 from ..data import mnist as data
 from .. import runtime
-from ..runner import CENTRALIZED, Robot, Task
+from ..errors import UsageError
+from ..training.task import CENTRALIZED, Robot, Task
 from ..team import StackedModel
 
 BATCH_SIZE = 64
@@ -47,7 +48,7 @@ def resolve_dataset(cfg, rank):
                 raise
             return data.load(os.path.normpath(SHARED_OFFLINE_COPY), seed=seed), note
     except data.MNISTError as exc:
-        raise SystemExit(f"error: {exc}") from None
+        raise UsageError(str(exc)) from None
 
 
 class MNISTConvNet(nn.Module):
@@ -126,9 +127,9 @@ class MNISTTask(Task):
     def check(self, args, n):
         if min(args.batch_size, args.centralized_batch) < 1 or any(
                 v is not None and v < 1 for v in (args.train_subset, args.val_subset)):
-            raise SystemExit("error: --batch-size, --centralized-batch, --train-subset and --val-subset must be >= 1")
+            raise UsageError("--batch-size, --centralized-batch, --train-subset and --val-subset must be >= 1")
         if args.download and args.no_download:
-            raise SystemExit("error: --download (require the full MNIST) and --no-download contradict each other; "
+            raise UsageError("--download (require the full MNIST) and --no-download contradict each other; "
                              "pass one of them")
         if args.algorithm == CENTRALIZED:
             return []
@@ -136,7 +137,7 @@ class MNISTTask(Task):
             try:  # needs only N, not the data: refused before any robot loads anything
                 data.split_one_class(np.arange(data.NUM_CLASSES), n)
             except ValueError as exc:
-                raise SystemExit(f"error: {exc}") from None
+                raise UsageError(str(exc)) from None
         if n == 1:
             return [f"warning: with --split {args.split} this one robot holds every training image, all ten "
                     "digits" + (" (not one digit class)" if args.split == "one-class" else "")]
@@ -165,7 +166,7 @@ class MNISTTask(Task):
             try:
                 shards = data.make_split(cfg["split"], labels, n, seed=cfg["seed"])
             except ValueError as exc:
-                raise SystemExit(f"error: {exc}") from None
+                raise UsageError(str(exc)) from None
         val_images, val_labels = data.normalize(ds.val_images), ds.val_labels
         if cfg["val_subset"]:
             val_images, val_labels = val_images[:cfg["val_subset"]], val_labels[:cfg["val_subset"]]

@@ -11,6 +11,7 @@ from cocol_dist import topology as topo
 from cocol_dist.data import floorplan as fp, trajectories as tr
 from cocol_dist.codec import aligned
 from cocol_dist.network import HEADER_BYTES
+from cocol_dist.errors import UsageError
 from cocol_dist.runner import run
 from cocol_dist.tasks.mapping import FourierNet, MappingTask, ScanStream, _DiskSchedule, _Positions, draw_maps
 from harness import run_group
@@ -101,7 +102,7 @@ def test_path_through_a_wall_is_refused_naming_the_robot(tmp_path):
     waypoints = tr.generate_trajectories(plan, robots=2, scenario="high", seed=0)
     bad = np.array([[-0.99, -0.99], [0.0, -0.99], [0.0, 0.0], [-0.99, -0.99]])  # the outer wall's corner
     tr.save_waypoints([waypoints[0], bad], tmp_path / "paths")
-    with pytest.raises(SystemExit, match="robot 1's path enters a wall.*2.npy"):
+    with pytest.raises(UsageError, match="robot 1's path enters a wall.*2.npy"):
         run(MappingTask(), ["--backend", "sim", "--robots", "2", "--rounds", "1", "--floorplan",
                             str(tmp_path / "plan.png"), "--trajectories", str(tmp_path / "paths"),
                             "--out", str(tmp_path / "run")] + SMALL)
@@ -190,10 +191,10 @@ def test_floorplan_border_and_device_checks(tmp_path):
     assert not world.occupancy[border:-border, border:100].any()
     world = task.world({**cfg, "algorithm": "cocol", "border": 5}, 2)
     assert world.occupancy[:5].all() and not world.occupancy[5, 5:100].any()
-    with pytest.raises(SystemExit, match="needs --backend sim"):
+    with pytest.raises(UsageError, match="needs --backend sim"):
         MappingTask._device({**cfg, "algorithm": "cocol", "backend": "gloo", "device": "cuda"})
     if not torch.cuda.is_available():
-        with pytest.raises(SystemExit, match="no CUDA device"):
+        with pytest.raises(UsageError, match="no CUDA device"):
             MappingTask._device({**cfg, "algorithm": "cocol", "backend": "sim", "device": "cuda"})
 
 
@@ -209,5 +210,5 @@ def test_schedule_rounds_make_a_run_the_prefix_of_a_longer_one():
     args = build_parser(task).parse_args(["--rounds", "30", "--schedule-rounds", "4000", "--algorithm", "dsgt"])
     task.configure(args)
     assert args.lr_final is None  # DSGT's step is constant: nothing to cut
-    with pytest.raises(SystemExit, match="shorter than --rounds"):
+    with pytest.raises(UsageError, match="shorter than --rounds"):
         task.configure(build_parser(task).parse_args(["--rounds", "30", "--schedule-rounds", "20"]))

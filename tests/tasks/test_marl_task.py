@@ -11,6 +11,7 @@ from cocol_dist.envs.predator_prey import PredatorPrey
 from cocol_dist.network import HEADER_BYTES
 from cocol_dist.optimizer import default_network
 from cocol_dist.rl import ppo
+from cocol_dist.errors import UsageError
 from cocol_dist.runner import run
 from cocol_dist.tasks.marl import MARLTask, SharedWorld, rounds_per_iteration, watch
 from harness import run_group
@@ -145,7 +146,7 @@ def test_centralized_and_dsgt_count_rounds_per_rollout(tmp_path):
     (["--iterations", "0"], "--iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1"),
 ])
 def test_flags_the_example_refuses(argv, message):
-    with pytest.raises(SystemExit, match=message):
+    with pytest.raises(UsageError, match=message):
         run(MARLTask(), argv + ["--no-progress"])
 
 
@@ -174,9 +175,9 @@ def test_a_resumed_simulated_team_repeats_the_uninterrupted_one(tmp_path):
 
 def test_a_team_of_other_than_three_predators_is_refused():
     errors = run_group(_robot, 2, ["--iterations", "1", "--no-progress"], timeout=60, expect_failure=True)
-    assert all(name == "SystemExit" and "predator-prey has 3 predators" in msg for name, msg in errors.values())
+    assert all(name == "UsageError" and "predator-prey has 3 predators" in msg for name, msg in errors.values())
 
 
 def test_watching_a_run_without_models_names_the_directory(tmp_path):
-    with pytest.raises(SystemExit, match="models holds no robot<i>.pt"):
+    with pytest.raises(UsageError, match="models holds no robot<i>.pt"):
         run(MARLTask(), ["--watch", str(tmp_path), "--video", str(tmp_path / "x.gif")])

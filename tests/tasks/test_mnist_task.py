@@ -77,4 +77,4 @@ def test_bad_runs_end_with_one_clear_line(synthetic_mnist, tmp_path, argv, n, te
     base = ["--rounds", "1", "--no-progress", "--out", str(tmp_path / "r"), "--data-dir", synthetic_mnist]
     errors = run_group(_robot, n, base + argv, timeout=60, comm_timeout=10, expect_failure=True)
     name, msg = errors[0]
-    assert name == "SystemExit" and text in msg, msg
+    assert name == "UsageError" and text in msg, msg
