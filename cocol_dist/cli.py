@@ -17,6 +17,7 @@ import sys
 import click
 
 from . import launcher
+from .topology import TOPOLOGIES
 
 _RUN_HELP = """Start ROBOTS robot processes running SCRIPT (with ARGS) on this machine, via torchrun.
 
@@ -111,24 +112,23 @@ def _range(values, fmt="{:.6g}") -> str:
     return fmt.format(lo) if lo == hi else f"{fmt.format(lo)} .. {fmt.format(hi)}"
 
 
-@main.command()
-@click.argument("kind", type=click.Choice(["ring", "complete", "random"]))
+@main.command(help="Describe a KIND topology over N robots: edges, degrees, connectivity, mixing weights (of "
+                   "round 0 for a time-varying one). KIND: "
+                   + "; ".join(f"{name}: {text}" for name, text in TOPOLOGIES.items()) + ".")
+@click.argument("kind", type=click.Choice(list(TOPOLOGIES)))
 @click.argument("n", type=int)
 @click.option("--fiedler", type=float, default=1.0, show_default=True,
               help="random: target algebraic connectivity.")
 @click.option("--tol", type=float, default=0.01, show_default=True, help="random: allowed deviation from --fiedler.")
-@click.option("--seed", type=int, default=0, show_default=True, help="random: seed of the robot positions.")
+@click.option("--seed", type=int, default=0, show_default=True, help="random, random-varying: seed of the graphs.")
 def topology(kind, n, fiedler, tol, seed):
-    """Describe a KIND topology over N robots: edges, degrees, connectivity, mixing weights."""
     from . import topology as topo
 
     try:
-        if kind == "ring":
-            graph = topo.ring(n)
-        elif kind == "complete":
-            graph = topo.complete(n)
-        else:
+        if kind == "random":  # the named graph with this command's own connectivity window
             graph = topo.random_geometric(n, fiedler=fiedler, tol=tol, seed=seed)
+        else:
+            graph = topo.as_schedule(topo.from_name(kind, n, seed))(0)
         lam2 = topo.algebraic_connectivity(graph)
         W = topo.metropolis_weights(graph)
     except topo.TopologyError as e:
@@ -137,7 +137,7 @@ def topology(kind, n, fiedler, tol, seed):
     degrees = [d for _, d in graph.degree()]
     edge_w = [float(W[u, v]) for u, v in graph.edges()]
     self_w = [float(W[i, i]) for i in range(n)]
-    title = f"{kind}, {n} robot{'s' if n != 1 else ''}"
+    title = f"{kind}, {n} robot{'s' if n != 1 else ''}" + (", round 0" if kind == "random-varying" else "")
     if kind == "random":
         title += f" (fiedler {fiedler} ± {tol}, seed {seed}, radius {graph.graph['radius']:.4g})"
     connected = "connected" if n == 1 or lam2 > 0 else "disconnected"

@@ -107,8 +107,8 @@ def test_topology_bad_input_is_one_line_error(args, fragment):
 
 
 def test_topology_unknown_kind_is_usage_error():
-    result = invoke("topology", "star", "5")
-    assert result.exit_code == 2 and "Traceback" not in result.output and "'star'" in result.output
+    result = invoke("topology", "torus", "5")
+    assert result.exit_code == 2 and "Traceback" not in result.output and "'torus'" in result.output
 
 
 def test_info():

@@ -7,14 +7,11 @@ import math
 import os
 from typing import Dict, List
 
-from .. import runtime
+from .. import runtime, topology as topo
 from ..algorithms import ALGORITHMS
 from ..compression import CompressionError, check_spec
 from ..errors import UsageError
 from .task import CENTRALIZED, Task
-
-TOPOLOGIES = {"ring": "ring", "complete": "complete",
-              "random": "random geometric graph with algebraic connectivity 1 ± 0.01"}
 
 # Every flag of the runner and of the library's tasks, declared once: True when it changes the run's
 # results (a resumed run must keep its value, and reports tell runs apart by it), False when it only
@@ -145,9 +142,9 @@ def build_parser(task: Task) -> argparse.ArgumentParser:
     g = p.add_argument_group("run (shared by all examples)")
     g.add_argument("--algorithm", default="cocol", choices=sorted(ALGORITHMS) + [CENTRALIZED],
                    help="decentralized algorithm, or 'centralized': one process trains on the pooled data")
-    topologies = {**TOPOLOGIES, **task.topologies}
+    topologies = {**topo.TOPOLOGIES, **task.topologies}  # the library's names (topology.from_name), the task's own
     g.add_argument("--topology", default=task.default_topology, choices=list(topologies),
-                   help="; ".join(name if text == name else f"{name}: {text}" for name, text in topologies.items()))
+                   help="; ".join(f"{name}: {text}" for name, text in topologies.items()))
     g.add_argument("--rounds", type=int, default=task.default_rounds, help="communication rounds")
     g.add_argument("--eval-every", type=int, default=task.default_eval_every,
                    help="evaluate every this many rounds")

@@ -109,7 +109,7 @@ def run_graph(task: Task, cfg: dict, n: int):
         return None
     if cfg["topology"] in task.topologies:
         return task.topology(cfg, n)
-    return make_topology(cfg["topology"], n, cfg["seed"])
+    return topo.from_name(cfg["topology"], n, cfg["seed"])
 
 
 def dry_run_optimizer(task: Task, args: argparse.Namespace, opt_cfg: dict, n: int) -> None:
@@ -119,17 +119,9 @@ def dry_run_optimizer(task: Task, args: argparse.Namespace, opt_cfg: dict, n: in
     message. A topology the task builds itself is stood in for by the complete graph (no data yet)."""
     graph = None
     if args.algorithm != CENTRALIZED:
-        graph = topo.complete(n) if args.topology in task.topologies else make_topology(args.topology, n, args.seed)
+        graph = topo.complete(n) if args.topology in task.topologies else topo.from_name(args.topology, n, args.seed)
     build_optimizer([torch.nn.Parameter(torch.zeros(n, 1))], args.algorithm, opt_cfg, graph, SimNetwork(n),
                     args.link_failure, args.seed)
-
-
-def make_topology(kind: str, n: int, seed: int):
-    if kind == "ring":
-        return topo.ring(n)
-    if kind == "complete":
-        return topo.complete(n)
-    return topo.random_geometric(n, fiedler=1.0, tol=0.01, seed=seed)
 
 
 def describe_graph(graph) -> Optional[dict]:
