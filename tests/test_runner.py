@@ -1,5 +1,6 @@
 """Pieces of the shared runner that need no processes."""
 
+import copy
 import json
 import os
 
@@ -169,3 +170,54 @@ def test_the_last_line_reports_the_final_accuracy_and_the_megabytes(capsys, mnis
             f"{row['bytes'] / 1e6:.2f} MB sent by all robots (+ {row['monitor_bytes'] / 1e6:.2f} MB of monitoring)"
             ) in last
     assert row["bytes"] > 0 and last.endswith(f"log: {os.path.join(out_dir, 'log.jsonl')}")
+
+
+# -- the flag declaration and the centralized optimizer ---------------------------------------------
+
+
+def test_every_flag_of_every_task_is_declared_once_with_whether_it_changes_results():
+    from cocol_dist.tasks.mapping import MappingTask
+    from cocol_dist.tasks.marl import MARLTask
+    dests = {a.dest for task in (MNISTTask(), MappingTask(), MARLTask())
+             for a in runner.build_parser(task)._actions if a.dest != "help"}
+    assert dests == set(runner.FLAG_CHANGES_RESULTS)
+    assert runner.RESUMABLE_FLAGS == {k for k, v in runner.FLAG_CHANGES_RESULTS.items() if not v}
+    assert {"out", "resume", "threads", "scan_cache"} <= runner.RESUMABLE_FLAGS
+    assert "seed" in runner.NOT_DISTINGUISHING and "seed" not in runner.RESUMABLE_FLAGS
+    assert runner.RESUMABLE_FLAGS <= runner.NOT_DISTINGUISHING and "lr" not in runner.NOT_DISTINGUISHING
+
+
+def test_centralized_optimizer_counts_rounds_follows_the_schedule_and_resumes():
+    def make():
+        torch.manual_seed(0)
+        model = torch.nn.Linear(3, 1)
+        opt = runner.CentralizedOptimizer(model.parameters(), lr=0.1, local_steps=2)
+        return model, opt, torch.optim.lr_scheduler.LambdaLR(opt, runner.log_decay(0.1, 0.01, 5))
+
+    def closure(model, opt):
+        opt.zero_grad()
+        loss = model(torch.ones(4, 3)).pow(2).mean()
+        loss.backward()
+        return loss
+
+    model, opt, schedule = make()
+    for k in range(3):  # three rounds of two steps
+        opt.step(lambda: closure(model, opt))
+        assert not opt.round_completed
+        opt.step(lambda: closure(model, opt))
+        assert opt.round_completed
+        schedule.step()
+    assert (opt.round, opt.steps, opt.gradient_evaluations) == (3, 6, 6)
+    assert opt._inner.param_groups[0]["lr"] == pytest.approx(0.1 * runner.log_decay(0.1, 0.01, 5)(3))
+    assert opt.local_traffic() == [(0, 0, 0, 0)] and opt.stats()["communication_seconds"] == 0.0
+    assert len(opt.gather(opt.flat)) == 1 and opt.flat.shape == (4,)
+    state, weights = copy.deepcopy(opt.state_dict()), model.state_dict()  # as a checkpoint file holds them
+    other_model, other, other_schedule = make()
+    other_model.load_state_dict(weights)
+    other.load_state_dict(state)
+    other_schedule.load_state_dict(schedule.state_dict())
+    for o, m in ((opt, model), (other, other_model)):
+        o.step(lambda: closure(m, o))
+    assert other.steps == opt.steps == 7 and torch.equal(other.flat, opt.flat)
+    with pytest.raises(ValueError, match="lr must be a positive number, got 0"):
+        runner.CentralizedOptimizer(model.parameters(), lr=0)

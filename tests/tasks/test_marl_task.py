@@ -88,8 +88,30 @@ def _robot(rank, n, argv):
     return run(MARLTask(), argv)
 
 
+def test_three_predators_run_cocol_log_its_traffic_and_the_run_can_be_watched(tmp_path):
+    """A short run over gloo with 14 batched worlds: the log's counts and bytes, the config, the video."""
+    out = tmp_path / "run"
+    argv = ["--algorithm", "cocol", "--iterations", "3", "--lr", "1e-3", "--envs", "14", "--out", str(out),
+            "--no-progress"]
+    run_group(_robot, 3, argv, timeout=240, comm_timeout=60)
+    rows = [json.loads(line) for line in open(out / "log.jsonl")]
+    assert len(rows) == 4 and rows[-1]["env_steps"] == 4 * 14 * 50
+    # learning traffic: one round per rollout, each robot sends θ̂ and y (actor + critic) to 2 neighbours
+    d = 9477 + 9217
+    assert rows[-1]["bytes"] == 3 * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
+    assert rows[-1]["environment_bytes"] > 0 and rows[-1]["paper_timesteps"] == 4 * rows[-1]["env_steps"]
+    config = json.load(open(out / "config.json"))
+    assert config["optimizer"]["local_steps"] == 5 and config["data"]["rounds_per_iteration"] == 1
+    assert config["envs"] == 14 and config["data"]["envs"] == 14
+    video = run(MARLTask(), ["--watch", str(out), "--video", str(tmp_path / "episode.gif"), "--episode-steps", "5",
+                             "--envs", "14"])
+    assert video == str(tmp_path / "episode.gif") and os.path.getsize(video) > 0
+    assert os.path.getsize(watch(str(out), str(tmp_path / "world3.gif"), episode_steps=5, envs=14, world=3)) > 0
+
+
+@pytest.mark.slow
 def test_three_predators_learn_with_cocol(tmp_path):
-    """A short run (seeded, so deterministic) whose reward ends above the random policy's."""
+    """A longer run (seeded, so deterministic) whose reward ends above the random policy's (minutes)."""
     out = tmp_path / "run"
     argv = ["--algorithm", "cocol", "--iterations", "50", "--lr", "1e-3", "--envs", "14", "--out", str(out),
             "--no-progress"]
@@ -98,15 +120,8 @@ def test_three_predators_learn_with_cocol(tmp_path):
     assert len(rows) == 51 and rows[-1]["env_steps"] == 51 * 14 * 50
     rewards = [r["reward_mean"] for r in rows]
     assert np.mean(rewards[-10:]) > np.mean(rewards[:10]) + 3.0, rewards
-    # learning traffic: one round per rollout, each robot sends θ̂ and y (actor + critic) to 2 neighbours
     d = 9477 + 9217
     assert rows[-1]["bytes"] == 50 * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
-    assert rows[-1]["environment_bytes"] > 0 and rows[-1]["paper_timesteps"] == 4 * rows[-1]["env_steps"]
-    config = json.load(open(out / "config.json"))
-    assert config["optimizer"]["local_steps"] == 5 and config["data"]["rounds_per_iteration"] == 1
-    video = watch(str(out), str(tmp_path / "episode.gif"), episode_steps=5, envs=14, world=3)
-    assert os.path.getsize(video) > 0
-    assert config["envs"] == 14 and config["data"]["envs"] == 14
 
 
 def test_the_simulated_team_repeats_the_gloo_run(tmp_path):
