@@ -6,40 +6,45 @@ algorithms work on a single vector θ and a message is one buffer, with no copy 
 """
 from __future__ import annotations
 
-import itertools
-from typing import Any, Callable, Dict, Iterable, List, Optional, Protocol, Sequence
+from typing import Callable, Dict, Iterable, List, Optional, Protocol, Sequence, Tuple, Union
 
 import psutil
 import torch
 
+from . import channels
 from . import compression as comp
 from . import topology as topo
 from .algorithms import ALGORITHMS, Algorithm
+from .channels import Channel
 from .codec import MessageCodec
-from .network import ALGORITHM, MONITOR, HEADER_BYTES, ProcessGroupNetwork
-from .rounds import RoundPlanner, uniform_weights
+from .exchange import ALGORITHM, MONITOR, Inbox, RoundPlan, TeamCounter
+from .mixing import Uniform
+from .network import HEADER_BYTES, ProcessGroupNetwork
+from .rounds import RoundPlanner
 
 INNER_OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}
-_channels = itertools.count()  # one message channel per optimizer, in creation order (same on every rank)
 _default_network: Optional[ProcessGroupNetwork] = None
 
 
 class Network(Protocol):
     """The exchange backend an optimizer drives: `ProcessGroupNetwork` (one robot per process) or
-    `SimNetwork` (the whole team in one process). The optimizer hands a network back only the counters
-    and plans of that same backend."""
+    `SimNetwork` (the whole team in one process). Both hold R local robots (`ranks`; R = 1 or N) and
+    take and return (R, d) tensors, `RoundPlan`s and `TeamCounter`s; `stacked` says whether the model's
+    own parameters carry the robots along dim 0 (the simulated team's `StackedModel`)."""
 
     rank: int
     world_size: int
+    ranks: Tuple[int, ...]
     stacked: bool
 
-    def new_counter(self) -> Any: ...
+    def new_counter(self) -> TeamCounter: ...
 
-    def exchange(self, vectors: Sequence[torch.Tensor], plan: Any, counter: Any, purpose: str = ...,
-                 channel: int = ..., codec: Optional[MessageCodec] = ...) -> Any: ...
+    def exchange(self, vectors: Sequence[torch.Tensor], plan: RoundPlan, counter: TeamCounter,
+                 purpose: str = ..., channel: Union[Channel, int] = ...,
+                 codec: Optional[MessageCodec] = ...) -> Inbox: ...
 
-    def gather(self, vector: torch.Tensor, counter: Any, round: int = ..., dst: int = ..., purpose: str = ...,
-               channel: int = ...) -> Optional[List[torch.Tensor]]: ...
+    def gather(self, vector: torch.Tensor, counter: TeamCounter, round: int = ..., dst: int = ...,
+               purpose: str = ..., channel: Union[Channel, int] = ...) -> Optional[List[torch.Tensor]]: ...
 
 
 def default_network() -> ProcessGroupNetwork:
@@ -76,6 +81,9 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         consensus_step: γ of the error-feedback mixing x_i + γ Σ_j w_ij (x̂_j − x̂_i); default 1 for
             unbiased compressors, and a step that suits the compressor otherwise (docs/algorithms.md).
         compression_seed: seeds the compressors' random choices (every rank must pass the same).
+        channel: the name of this optimizer's message channel (`cocol_dist.channels`); by default
+            "optimizer k" for the k-th optimizer of the process, which every rank must then build in the
+            same order.
         buffers: a module (or tensors) whose floating-point buffers (BatchNorm running statistics) are
             mixed with the round's weights after every round, as one more uncompressed message counted as
             algorithm traffic; by default buffers stay local (docs/porting.md).
@@ -88,7 +96,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                  network: Optional[Network] = None, tracking_gradient: Optional[str] = None,
                  compression: comp.CompressionSpec = None, error_feedback: Optional[bool] = None,
                  consensus_step: Optional[float] = None, compression_seed: int = 0,
-                 buffers=None, **hyperparameters):
+                 buffers=None, channel: Optional[str] = None, **hyperparameters):
         if algorithm not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {algorithm!r}; choose one of {sorted(ALGORITHMS)}")
         cls = ALGORITHMS[algorithm]
@@ -102,16 +110,18 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
 
         self.network: Network = network if network is not None else default_network()
         self.rank, self.world_size = self.network.rank, self.network.world_size
-        self.stacked = self.network.stacked  # simulated team: every tensor carries the robots along dim 0
-        self.channel = next(_channels)
+        self.robots = len(self.network.ranks)  # R, the leading dim of every tensor: 1 (gloo) or N (simulated)
+        self.stacked = self.network.stacked  # the model's parameters carry the robots along dim 0
+        self.channel = channels.register_numbered("optimizer") if channel is None else channels.register(channel)
+        self.monitor_channel = channels.register(f"{self.channel.name} monitor")
         self.counter = self.network.new_counter()
         if cls.all_to_all:
             if weights is not None:
                 raise ValueError(f"{algorithm} averages over all ranks with weights 1/N; it takes no weights=")
-            self.planner = RoundPlanner(topo.complete(self.world_size), self.world_size, self.rank,
-                                        weights=uniform_weights)
+            self.planner = RoundPlanner(topo.complete(self.world_size), self.world_size, self.network.ranks,
+                                        weights=Uniform())
         else:
-            self.planner = RoundPlanner(topology, self.world_size, self.rank, weights=weights)
+            self.planner = RoundPlanner(topology, self.world_size, self.network.ranks, weights=weights)
 
         self._flatten_parameters()
         if cls.default_inner is None and (inner is not None or inner_options or reset_inner is not None):
@@ -162,18 +172,17 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             raise ValueError(f"DecentralizedOptimizer got {len(every)} parameters, all with requires_grad=False: "
                              "nothing to train")
         dtype, device = params[0].dtype, params[0].device
-        robots = self.world_size if self.stacked else None
+        robots = self.robots
         for i, p in enumerate(params):
             if p.dtype != dtype or p.device != device:
                 raise ValueError(f"all parameters must share one dtype and device (parameter {i} is {p.dtype} "
                                  f"on {p.device}, parameter 0 is {dtype} on {device})")
-            if robots is not None and (p.dim() == 0 or p.shape[0] != robots):
+            if self.stacked and (p.dim() == 0 or p.shape[0] != robots):
                 raise ValueError(f"the simulated network holds {robots} robots: every parameter must be stacked "
                                  f"along dim 0 (parameter {i} has shape {tuple(p.shape)}); use cd.StackedModel")
-        lead = () if robots is None else (robots,)
-        per_robot = [p.numel() // (robots or 1) for p in params]
+        per_robot = [p.numel() // robots for p in params]
         self.numel = sum(per_robot)  # d, the entries of one robot's model
-        self.flat = torch.empty(*lead, self.numel, dtype=dtype, device=device)
+        self.flat = torch.empty(robots, self.numel, dtype=dtype, device=device)  # (R, d): robot r's θ is row r
         self._flat_grad = torch.zeros_like(self.flat)
         self._slices = []  # per param group, its slice of the last dim (a group's parameters are contiguous)
         offset, k = 0, 0
@@ -183,7 +192,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                 for p in group["params"]:
                     if not p.requires_grad:
                         continue
-                    view = self.flat[..., offset:offset + per_robot[k]].view(p.shape)
+                    view = self.flat[:, offset:offset + per_robot[k]].view(p.shape)
                     view.copy_(p)
                     p.data = view  # the parameter now lives in the flat buffer
                     offset += per_robot[k]
@@ -221,7 +230,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if codec is None:
             codec = self._codecs[("buffers",)] = MessageCodec(
                 ("buffers",), {"buffers": comp.Identity().bind(self.flat_buffers.dtype, ())},
-                self.flat_buffers.numel(), self.flat_buffers.dtype, [self.rank], settings=self._settings)
+                self.flat_buffers.numel(), self.flat_buffers.dtype, self.network.ranks, settings=self._settings)
         (mixed,) = self.network.exchange([self.flat_buffers], self.plan(), self.counter, ALGORITHM, self.channel,
                                          codec=codec).mix()
         self.flat_buffers.copy_(mixed)
@@ -257,9 +266,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             if unknown:
                 raise RuntimeError(f"{self.algorithm_name} sent undeclared streams {unknown} (declare them in "
                                    f"its `streams`)")
-            ranks = range(self.world_size) if self.stacked else [self.rank]
             codec = self._codecs[names] = MessageCodec(
-                names, self.compressors, self.numel, self.flat.dtype, ranks, self.error_feedback,
+                names, self.compressors, self.numel, self.flat.dtype, self.network.ranks, self.error_feedback,
                 self.consensus_step, self.compression_seed, self._settings)
         return codec
 
@@ -302,17 +310,15 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if self._inner is not None and self.reset_inner_each_round:
             self._inner.state.clear()
 
-    def plan(self):
-        if self.stacked:
-            return self.planner.team_plan(self.round, dtype=self.flat.dtype)
+    def plan(self) -> RoundPlan:
         return self.planner.plan(self.round)
 
-    def degree(self):
-        """This robot's number of neighbours this round (a (N, 1) column for a simulated team)."""
-        return self.plan().degrees if self.stacked else self.plan().degree
+    def degree(self) -> torch.Tensor:
+        """Each local robot's number of neighbours this round, an (R, 1) column like θ."""
+        return self.plan().degrees(self.flat)
 
-    def exchange(self, vectors):
-        """One message to each neighbour with the named vectors {stream: tensor}; returns the Inbox."""
+    def exchange(self, vectors) -> Inbox:
+        """One message to each neighbour with the named (R, d) vectors {stream: tensor}; returns the Inbox."""
         names = tuple(vectors)
         return self.network.exchange(list(vectors.values()), self.plan(), self.counter, ALGORITHM, self.channel,
                                      codec=self._codec(names))
@@ -346,8 +352,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                                "call loss.backward() before opt.step()")
         self.gradient_evaluations += 1
         out = self._flat_grad if out is None else out
-        shape = (self.world_size, -1) if self.stacked else (-1,)
-        torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(shape)
+        torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(self.robots, -1)
                    for g, p in zip(grads, self._params)], dim=-1, out=out)
         return out
 
@@ -416,15 +421,15 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
     def local_traffic(self):
         """Per local robot (one for gloo, N for a simulated team): algorithm bytes sent (headers
         included), payload bytes sent, monitoring bytes sent, and the algorithm bytes uncompressed."""
-        counters = self.counter.robots if self.stacked else [self.counter]
         return [(c.summary(ALGORITHM)["bytes_sent"], c.summary(ALGORITHM)["payload_bytes_sent"],
-                 c.summary(MONITOR)["bytes_sent"], c.summary(ALGORITHM)["uncompressed_bytes_sent"]) for c in counters]
+                 c.summary(MONITOR)["bytes_sent"], c.summary(ALGORITHM)["uncompressed_bytes_sent"])
+                for c in self.counter.robots]
 
     def gather(self, vector: torch.Tensor, dst: int = 0):
         """Collect `vector` from every rank on `dst` (a list in rank order there, None elsewhere),
         counted as monitoring traffic, not algorithm traffic. A simulated team passes (N, k) rows."""
         return self.network.gather(vector, self.counter, round=self.round, dst=dst, purpose=MONITOR,
-                                   channel=1_000_000 + self.channel)
+                                   channel=self.monitor_channel)
 
     def state_dict(self) -> dict:
         state = super().state_dict()
@@ -454,12 +459,19 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             if extra.get(key, False) != mine:
                 raise ValueError(f"rank {self.rank}: checkpoint was saved with {key}={extra.get(key)!r}, this "
                                  f"optimizer has {key}={mine!r}")
+        missing = [k for k in ("round", "local_step", "steps", "gradient_evaluations", "algorithm_state", "inner",
+                               "bytes") if k not in extra]
+        if missing:
+            raise ValueError(f"rank {self.rank}: checkpoint's 'decentralized' entry lacks {missing} (saved by another "
+                             "version of cocol_dist, or edited?)")
         super().load_state_dict(state_dict)
         for k in ("round", "local_step", "steps", "gradient_evaluations"):
             setattr(self, k, extra[k])
-        self.algorithm.load_state_dict(extra["algorithm_state"])
+        self.algorithm.load_state_dict({k: self._as_rows(v) for k, v in extra["algorithm_state"].items()})
         if self._inner is not None and extra["inner"] is not None:
-            self._inner.load_state_dict(extra["inner"])
+            inner = extra["inner"]
+            self._inner.load_state_dict({**inner, "state": {
+                key: {name: self._as_rows(v) for name, v in entry.items()} for key, entry in inner["state"].items()}})
         self.counter.load_state_dict(extra["bytes"])
         saved = extra.get("compression", {"settings": self._settings, "codecs": {}})
         if saved["settings"] != self._settings:
@@ -468,6 +480,12 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self._codecs = {}
         for key, state in saved["codecs"].items():
             self._codec(tuple(key.split(","))).load_state_dict(state)
+
+    def _as_rows(self, value):
+        """A saved per-robot tensor of a one-robot checkpoint from before the team model, (d,) -> (1, d)."""
+        if torch.is_tensor(value) and value.dim() == 1 and self.robots == 1:
+            return value.reshape(1, -1)
+        return value
 
     def __repr__(self) -> str:
         return (f"DecentralizedOptimizer(algorithm={self.algorithm_name!r}, rank={self.rank}/{self.world_size}, "

@@ -79,7 +79,8 @@ ROUNDS = 12
 def _gloo(rank, n):
     out = {}
     for alg, opts, compression in SIM_GLOO:
-        out[alg] = least_squares_run(rank, n, {"algorithm": alg, "lr": 0.1, "rounds": ROUNDS, "topology": "random-varying",
+        out[alg] = least_squares_run(rank, n, {"algorithm": alg, "lr": 0.1, "rounds": ROUNDS,
+                                               "topology": "random-varying",
                                                "options": {**opts, **compression}, "problem": {"dim": DIM}})
     return out
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import cocol_dist as cd
-from cocol_dist.network import ByteCounter, HEADER_BYTES, ProcessGroupNetwork, RoundPlan
+from cocol_dist.network import HEADER_BYTES, ProcessGroupNetwork, RoundPlan
 from cocol_dist.rounds import RoundPlanner
 from harness import run_group
 from workers import make_topology
@@ -47,7 +47,7 @@ def _exchange_once(rank, n, graph_for_rank, numel_for_rank, round_for_rank, sile
     net = ProcessGroupNetwork()
     planner = RoundPlanner(graph_for_rank(rank, n), n, rank)
     vec = torch.ones(numel_for_rank(rank))
-    net.exchange([vec], planner.plan(round_for_rank(rank)), ByteCounter())
+    net.exchange([vec], planner.plan(round_for_rank(rank)), net.new_counter())
     return "exchanged"
 
 
@@ -89,7 +89,7 @@ def test_silent_neighbour_fails_fast_naming_it():
 
 def _gather(rank, n):
     net = ProcessGroupNetwork()
-    counter = ByteCounter()
+    counter = net.new_counter()
     got = net.gather(torch.full((3,), float(rank)), counter, round=2)
     return got, counter.summary("monitor"), counter.summary("algorithm")
 
@@ -107,10 +107,12 @@ def test_gather_collects_in_rank_order_and_counts_as_monitoring():
 
 def test_inbox_mix_is_rank_ordered_weighted_sum():
     from cocol_dist.network import Inbox
-    plan = RoundPlan(round=0, rank=1, neighbors=(0, 2), weights={0: 0.25, 1: 0.5, 2: 0.25}, graph_hash=0)
-    inbox = Inbox(plan, own=[torch.tensor([2.0])], received={0: [torch.tensor([4.0])], 2: [torch.tensor([8.0])]})
+    plan = RoundPlan.for_robot(round=0, rank=1, weights={2: 0.25, 1: 0.5, 0: 0.25}, graph_hash=0, world_size=3)
+    assert plan.neighbors == (0, 2) and plan.degree == 2
+    inbox = Inbox(plan, own=[torch.tensor([[2.0]])], received={0: [torch.tensor([4.0])], 2: [torch.tensor([8.0])]})
     assert inbox.mix()[0].item() == 0.25 * 4 + 0.5 * 2 + 0.25 * 8
     assert inbox.neighbor_sum()[0].item() == 12.0
+    assert plan.degrees(torch.zeros(1, dtype=torch.float64)).tolist() == [[2.0]]
 
 
 def _crashing_neighbour(rank, n):
@@ -133,7 +135,7 @@ def _mixed(rank, n):
     net = ProcessGroupNetwork()
     plan = RoundPlanner(cd.topology.ring(n), n, rank).plan(0)
     try:
-        net.exchange([torch.zeros(2), torch.zeros(2, dtype=torch.float64)], plan, ByteCounter())
+        net.exchange([torch.zeros(2), torch.zeros(2, dtype=torch.float64)], plan, net.new_counter())
     except TypeError as exc:
         return str(exc)
 
@@ -150,4 +152,4 @@ def test_a_different_dtype_is_reported_like_a_different_size():
 def _exchange_dtype(rank, n):
     net = ProcessGroupNetwork()
     plan = RoundPlanner(cd.topology.ring(n), n, rank).plan(0)
-    net.exchange([torch.ones(4, dtype=torch.float32 if rank == 0 else torch.float64)], plan, ByteCounter())
+    net.exchange([torch.ones(4, dtype=torch.float32 if rank == 0 else torch.float64)], plan, net.new_counter())

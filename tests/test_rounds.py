@@ -8,7 +8,7 @@ from cocol_dist.rounds import RoundPlanner, uniform_weights
 
 
 def test_static_ring_plan_uses_metropolis_weights():
-    plan = RoundPlanner(cd.topology.ring(6), 6, rank=0).plan(3)
+    plan = RoundPlanner(cd.topology.ring(6), 6, ranks=0).plan(3)
     assert plan.round == 3 and plan.neighbors == (1, 5)
     assert plan.weights == pytest.approx({0: 1 / 3, 1: 1 / 3, 5: 1 / 3})
     assert plan.graph_hash == cd.topology.graph_hash(cd.topology.ring(6))
@@ -16,7 +16,7 @@ def test_static_ring_plan_uses_metropolis_weights():
 
 def test_time_varying_plan_follows_the_schedule_and_may_be_disconnected():
     graphs = [cd.topology.ring(4), nx.empty_graph(4)]
-    planner = RoundPlanner(lambda k: graphs[k % 2], 4, rank=2)
+    planner = RoundPlanner(lambda k: graphs[k % 2], 4, ranks=2)
     assert planner.plan(0).neighbors == (1, 3)
     isolated = planner.plan(1)
     assert isolated.neighbors == () and isolated.weights == {2: 1.0}

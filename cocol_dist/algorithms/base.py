@@ -2,7 +2,9 @@
 
 An algorithm sees flat vectors only (θ, the step's gradient) and a small context (`RobotContext`): the
 hyperparameters, an inner optimizer step, `exchange(vectors)` for this round's neighbours, and
-`fresh_gradient()` for a closure-evaluated gradient. It never touches torch.distributed.
+`fresh_gradient()` for a closure-evaluated gradient. It never touches torch.distributed, and never asks
+which backend it runs on: every vector is (R, d), the R robots of this process (1 for a gloo process, N
+for a simulated team) along dim 0, and every operation is row-wise.
 
 A round is `steps_per_round()` calls to `step()`; the optimizer calls, in order,
 `on_round_start` (first step of a round), `local_update` (every step), `on_round_end` (last step).
@@ -14,7 +16,7 @@ from typing import Callable, Dict, Mapping, Optional, Protocol, Union
 
 import torch
 
-from ..network import Inbox
+from ..exchange import Inbox
 
 Number = Union[float, torch.Tensor]
 
@@ -48,7 +50,8 @@ class RobotContext(Protocol):
     def reset_inner(self) -> None: ...
     def exchange(self, vectors: Mapping[str, torch.Tensor]) -> Inbox: ...
     def fresh_gradient(self) -> torch.Tensor: ...
-    def degree(self) -> int: ...
+    def degree(self) -> torch.Tensor:
+        """Each local robot's number of neighbours this round, an (R, 1) column of θ's dtype."""
 
 
 class Algorithm:
