@@ -313,11 +313,11 @@ def graph_statistics(scenario, rounds):
     """Edges per round and disconnected rounds of the disk graph over `rounds` rounds (from the paths alone)."""
     import numpy as np
     from cocol_dist.data import floorplan as fp, trajectories as tr
-    from cocol_dist.tasks.mapping import PAPER_COMM_RADIUS, _DiskSchedule, _Positions
+    from cocol_dist.tasks.mapping import PAPER_COMM_RADIUS, DiskSchedule, Positions
     shape = fp.load_floorplan(os.path.join(ROOT, DATA, "floor_img.png")).shape
     poses = [tr.interpolate(fp.normalized_to_world(w, shape))
              for w in tr.load_waypoints(os.path.join(ROOT, DATA, PATHS[scenario]))]
-    schedule = _DiskSchedule(_Positions(poses, 400, 10), PAPER_COMM_RADIUS * math.hypot(*shape))
+    schedule = DiskSchedule(Positions(poses, 400, 10), PAPER_COMM_RADIUS * math.hypot(*shape))
     edges = np.array([schedule(k).number_of_edges() for k in range(rounds)])
     return {"min": int(edges.min()), "mean": float(edges.mean()), "max": int(edges.max()),
             "disconnected": int(schedule.disconnected_before(rounds)), "rounds": rounds}

@@ -13,7 +13,7 @@ from cocol_dist.codec import aligned
 from cocol_dist.network import HEADER_BYTES
 from cocol_dist.errors import UsageError
 from cocol_dist.runner import run
-from cocol_dist.tasks.mapping import FourierNet, MappingTask, ScanStream, _DiskSchedule, _Positions, draw_maps
+from cocol_dist.tasks.mapping import DiskSchedule, FourierNet, MappingTask, Positions, ScanStream, draw_maps
 from harness import run_group
 
 SMALL = ["--scans-per-robot", "240", "--window", "40", "--scans-per-round", "5", "--batch-size", "256",
@@ -43,8 +43,8 @@ def test_window_holds_the_latest_scans_and_moves_with_rounds():
 def test_disk_schedule_follows_the_positions_and_counts_disconnected_rounds():
     far = np.stack([np.linspace(0, 100, 10), np.zeros(10)], 1)
     near = np.zeros((10, 2))
-    positions = _Positions([near, far], window=1, scans_per_round=1)
-    schedule = _DiskSchedule(positions, radius=25.0)
+    positions = Positions([near, far], window=1, scans_per_round=1)
+    schedule = DiskSchedule(positions, radius=25.0)
     assert schedule.time_varying
     for k in range(10):
         assert nx.utils.graphs_equal(schedule(k), topo.disk(positions(k), 25.0))
@@ -73,7 +73,7 @@ def test_seven_robots_map_together_over_gloo(tmp_path):
     task = MappingTask()
     world = task.world({**config, "floorplan": str(out / "floorplan.png"), "trajectories": str(out / "trajectories")},
                        7)
-    schedule = _DiskSchedule(_Positions(world.poses, 40, 5), world.radius)
+    schedule = DiskSchedule(Positions(world.poses, 40, 5), world.radius)
     messages = sum(2 * schedule(k).number_of_edges() for k in range(6))
     per_stream = aligned(25601 * 4)  # float32 vectors, each padded to the codec's alignment
     assert rows[-1]["payload_bytes"] == messages * 2 * per_stream
