@@ -36,6 +36,7 @@ from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 import torch
 
+from . import compression
 from .compression import Compressor
 
 ALIGN = 8  # each stream's bytes start at a multiple of 8, so float views of the payload stay aligned
@@ -260,4 +261,80 @@ class OnDevice:
         return self._home(self.inbox.neighbor_sum())
 
 
-__all__ = ["MessageCodec", "OnDevice", "NonFiniteMessage", "mix_row", "neighbor_sum_row", "stream_seed", "aligned"]
+def suggested_consensus_step(compressor: Compressor) -> float:
+    """γ for error feedback: 1 where C(x) is close to x, smaller the less of x a message carries
+    (measured on the least-squares and MNIST problems, docs/results/compression.md)."""
+    if isinstance(compressor, (compression.TopK, compression.RandK)):
+        return min(1.0, max(0.05, 5.0 * compressor.fraction))
+    return 1.0  # QSGD too: error feedback already scales it by 1/(1 + ω)
+
+
+class CodecSet:
+    """One optimizer's message encodings: each stream's compressor, error feedback, γ, the seed, the
+    settings text every rank compares in the hello, and one `MessageCodec` per kind of message."""
+
+    def __init__(self, algorithm: str, streams: Sequence[str], spec: compression.CompressionSpec,
+                 error_feedback: Optional[bool], consensus_step: Optional[float], seed: int, dtype: torch.dtype,
+                 tensor_sizes: Sequence[int], ranks: Sequence[int], buffers: int = 0):
+        compressors = compression.resolve(spec, algorithm, streams)
+        lossless = all(c.lossless for c in compressors.values())
+        paper = isinstance(spec, str) and spec.strip().lower() == "paper"
+        self.error_feedback = (not lossless and not paper) if error_feedback is None else bool(error_feedback)
+        if consensus_step is None:
+            consensus_step = min(suggested_consensus_step(c) for c in compressors.values()) \
+                if self.error_feedback else 1.0
+        if not 0 < float(consensus_step) <= 1:
+            raise ValueError(f"consensus_step must be in (0, 1], got {consensus_step!r}")
+        if consensus_step != 1.0 and not self.error_feedback:
+            raise ValueError("consensus_step applies to error feedback only (error_feedback=True)")
+        if not isinstance(seed, int):
+            raise ValueError(f"compression_seed must be an integer, got {seed!r}")
+        self.algorithm, self.dtype, self.ranks = algorithm, dtype, tuple(ranks)
+        self.d = sum(tensor_sizes)
+        self.compressors = {s: c.bind(dtype, tensor_sizes) for s, c in compressors.items()}
+        self.consensus_step, self.seed = float(consensus_step), seed
+        self.text = " ".join(f"{s}={c.spec}" for s, c in self.compressors.items())
+        self.settings = (f"{algorithm} {self.text} ef={int(self.error_feedback)} step={self.consensus_step:g} "
+                         f"seed={seed} buffers={buffers}")
+        self.codecs: Dict[tuple, MessageCodec] = {}
+
+    def get(self, names: Tuple[str, ...]) -> MessageCodec:
+        """The codec of a message carrying the streams `names`."""
+        codec = self.codecs.get(names)
+        if codec is None:
+            unknown = [n for n in names if n not in self.compressors]
+            if unknown:
+                raise RuntimeError(f"{self.algorithm} sent undeclared streams {unknown} (declare them in its "
+                                   "`streams`)")
+            codec = self.codecs[names] = MessageCodec(
+                names, self.compressors, self.d, self.dtype, self.ranks, self.error_feedback,
+                self.consensus_step, self.seed, self.settings)
+        return codec
+
+    def buffers(self, numel: int, dtype: torch.dtype) -> MessageCodec:
+        """The codec of the mixed module buffers (BatchNorm statistics): always uncompressed."""
+        codec = self.codecs.get(("buffers",))
+        if codec is None:
+            codec = self.codecs[("buffers",)] = MessageCodec(
+                ("buffers",), {"buffers": compression.Identity().bind(dtype, ())}, numel, dtype, self.ranks,
+                settings=self.settings)
+        return codec
+
+    def state_dict(self) -> dict:
+        return {"settings": self.settings,
+                "codecs": {",".join(k): c.state_dict() for k, c in self.codecs.items() if not c.plain}}
+
+    def check_settings(self, saved: dict, rank: int) -> None:
+        if saved["settings"] != self.settings:
+            raise ValueError(f"rank {rank}: checkpoint was saved with compression settings [{saved['settings']}], "
+                             f"this optimizer has [{self.settings}]")
+
+    def load_state_dict(self, saved: dict, rank: int) -> None:
+        self.check_settings(saved, rank)
+        self.codecs = {}
+        for key, state in saved["codecs"].items():
+            self.get(tuple(key.split(","))).load_state_dict(state)
+
+
+__all__ = ["MessageCodec", "CodecSet", "NonFiniteMessage", "mix_row", "neighbor_sum_row", "stream_seed", "aligned",
+           "suggested_consensus_step"]

@@ -11,17 +11,19 @@ which backend it runs on:
   robot with the very operations of `codec.mix_row` (so the backends walk bit-identical trajectories), or
   as one matrix product for an uncompressed exchange of a whole simulated team.
 * `TeamCounter`: one `ByteCounter` per local robot; `summary` adds them up.
+* `Network`: the protocol both backends implement (`ProcessGroupNetwork`, `SimNetwork`).
 """
 from __future__ import annotations
 
 import dataclasses
 from collections import defaultdict
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Protocol, Sequence, Tuple, Union
 
 import torch
 
-from .codec import mix_row, neighbor_sum_row
+from .channels import Channel
+from .codec import MessageCodec, mix_row, neighbor_sum_row
 from .wire import HEADER_BYTES
 
 ALGORITHM = "algorithm"  # traffic the learning algorithm needs
@@ -278,3 +280,24 @@ class TeamCounter:
                              f"{len(self.robots)}")
         for c, s in zip(self.robots, robots):
             c.load_state_dict(s)
+
+
+class Network(Protocol):
+    """The exchange backend an optimizer drives: `ProcessGroupNetwork` (one robot per process) or
+    `SimNetwork` (the whole team in one process). Both hold R local robots (`ranks`; R = 1 or N) and
+    take and return (R, d) tensors, `RoundPlan`s and `TeamCounter`s; `stacked` says whether the model's
+    own parameters carry the robots along dim 0 (the simulated team's `StackedModel`)."""
+
+    rank: int
+    world_size: int
+    ranks: Tuple[int, ...]
+    stacked: bool
+
+    def new_counter(self) -> TeamCounter: ...
+
+    def exchange(self, vectors: Sequence[torch.Tensor], plan: RoundPlan, counter: TeamCounter,
+                 purpose: str = ..., channel: Union[Channel, int] = ...,
+                 codec: Optional[MessageCodec] = ...) -> Inbox: ...
+
+    def gather(self, vector: torch.Tensor, counter: TeamCounter, round: int = ..., dst: int = ...,
+               purpose: str = ..., channel: Union[Channel, int] = ...) -> Optional[List[torch.Tensor]]: ...

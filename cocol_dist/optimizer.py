@@ -1,12 +1,13 @@
 """`DecentralizedOptimizer`: a drop-in `torch.optim.Optimizer` whose step is one local step of a
 decentralized algorithm; the algorithm decides when a communication round happens.
 
-The model's parameters are re-pointed into one flat contiguous buffer at construction, so the
-algorithms work on a single vector θ and a message is one buffer, with no copy per parameter tensor.
+The model's parameters live in one (R, d) buffer (`flat.py`), the R robots of this process along dim 0,
+so the algorithms work on one vector θ per robot and a message is one buffer. Nothing here asks which
+backend runs: both hand back the same plan, inbox and counter types (`exchange.py`).
 """
 from __future__ import annotations
 
-from typing import Callable, Dict, Iterable, List, Optional, Protocol, Sequence, Tuple, Union
+from typing import Callable, Dict, Iterable, Optional
 
 import psutil
 import torch
@@ -16,35 +17,15 @@ from . import compression as comp
 from . import topology as topo
 from .algorithms import ALGORITHMS, Algorithm
 from .channels import Channel
-from .codec import MessageCodec
-from .exchange import ALGORITHM, MONITOR, Inbox, RoundPlan, TeamCounter
+from .codec import CodecSet, suggested_consensus_step
+from .exchange import ALGORITHM, MONITOR, Inbox, Network, RoundPlan
+from .flat import FlatParameters
 from .mixing import Uniform
 from .network import HEADER_BYTES, ProcessGroupNetwork
 from .rounds import RoundPlanner
 
 INNER_OPTIMIZERS = {"adam": torch.optim.Adam, "adamw": torch.optim.AdamW, "sgd": torch.optim.SGD}
 _default_network: Optional[ProcessGroupNetwork] = None
-
-
-class Network(Protocol):
-    """The exchange backend an optimizer drives: `ProcessGroupNetwork` (one robot per process) or
-    `SimNetwork` (the whole team in one process). Both hold R local robots (`ranks`; R = 1 or N) and
-    take and return (R, d) tensors, `RoundPlan`s and `TeamCounter`s; `stacked` says whether the model's
-    own parameters carry the robots along dim 0 (the simulated team's `StackedModel`)."""
-
-    rank: int
-    world_size: int
-    ranks: Tuple[int, ...]
-    stacked: bool
-
-    def new_counter(self) -> TeamCounter: ...
-
-    def exchange(self, vectors: Sequence[torch.Tensor], plan: RoundPlan, counter: TeamCounter,
-                 purpose: str = ..., channel: Union[Channel, int] = ...,
-                 codec: Optional[MessageCodec] = ...) -> Inbox: ...
-
-    def gather(self, vector: torch.Tensor, counter: TeamCounter, round: int = ..., dst: int = ...,
-               purpose: str = ..., channel: Union[Channel, int] = ...) -> Optional[List[torch.Tensor]]: ...
 
 
 def default_network() -> ProcessGroupNetwork:
@@ -112,8 +93,6 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self.rank, self.world_size = self.network.rank, self.network.world_size
         self.robots = len(self.network.ranks)  # R, the leading dim of every tensor: 1 (gloo) or N (simulated)
         self.stacked = self.network.stacked  # the model's parameters carry the robots along dim 0
-        self.channel = channels.register_numbered("optimizer") if channel is None else channels.register(channel)
-        self.monitor_channel = channels.register(f"{self.channel.name} monitor")
         self.counter = self.network.new_counter()
         if cls.all_to_all:
             if weights is not None:
@@ -142,6 +121,10 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         self._setup_compression(cls, compression, error_feedback, consensus_step, compression_seed)
         self.round, self.local_step, self.steps, self.gradient_evaluations = 0, 0, 0, 0
         self._closure: Optional[Callable] = None
+        # last, so that a construction that fails leaves no channel behind
+        self.channel: Channel = (channels.register_numbered("optimizer") if channel is None
+                                 else channels.register(channel))
+        self.monitor_channel = channels.register(f"{self.channel.name} monitor")
 
     # -- construction helpers ---------------------------------------------------------------------
     def _check_hyperparameters(self, cls) -> None:
@@ -161,46 +144,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
                 raise ValueError("local_steps must be the same in every param group (rounds are global)")
 
     def _flatten_parameters(self) -> None:
-        every = [p for g in self.param_groups for p in g["params"]]
-        if not every:
-            raise ValueError("DecentralizedOptimizer got no parameters")
-        # As torch.optim: a parameter that takes no gradient is never touched. Frozen ones
-        # (requires_grad=False) stay out of the flat buffer, so they are neither updated nor sent.
-        self._frozen = [p for p in every if not p.requires_grad]
-        params = [p for p in every if p.requires_grad]
-        if not params:
-            raise ValueError(f"DecentralizedOptimizer got {len(every)} parameters, all with requires_grad=False: "
-                             "nothing to train")
-        dtype, device = params[0].dtype, params[0].device
-        robots = self.robots
-        for i, p in enumerate(params):
-            if p.dtype != dtype or p.device != device:
-                raise ValueError(f"all parameters must share one dtype and device (parameter {i} is {p.dtype} "
-                                 f"on {p.device}, parameter 0 is {dtype} on {device})")
-            if self.stacked and (p.dim() == 0 or p.shape[0] != robots):
-                raise ValueError(f"the simulated network holds {robots} robots: every parameter must be stacked "
-                                 f"along dim 0 (parameter {i} has shape {tuple(p.shape)}); use cd.StackedModel")
-        per_robot = [p.numel() // robots for p in params]
-        self.numel = sum(per_robot)  # d, the entries of one robot's model
-        self.flat = torch.empty(robots, self.numel, dtype=dtype, device=device)  # (R, d): robot r's θ is row r
-        self._flat_grad = torch.zeros_like(self.flat)
-        self._slices = []  # per param group, its slice of the last dim (a group's parameters are contiguous)
-        offset, k = 0, 0
-        with torch.no_grad():
-            for group in self.param_groups:
-                start = offset
-                for p in group["params"]:
-                    if not p.requires_grad:
-                        continue
-                    view = self.flat[:, offset:offset + per_robot[k]].view(p.shape)
-                    view.copy_(p)
-                    p.data = view  # the parameter now lives in the flat buffer
-                    offset += per_robot[k]
-                    k += 1
-                self._slices.append(slice(start, offset))
-        self._params = params
-        self._pointers = [p.data_ptr() for p in params]
-        self._tensor_sizes = tuple(per_robot)
+        self._flat = FlatParameters(self.param_groups, self.robots, self.stacked)
+        self.flat, self.numel, self._slices = self._flat.flat, self._flat.numel, self._flat.slices
 
     def _setup_buffers(self, buffers) -> None:
         if buffers is None:
@@ -226,50 +171,19 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
     def _mix_buffers(self) -> None:
         if self.flat_buffers is None:
             return
-        codec = self._codecs.get(("buffers",))
-        if codec is None:
-            codec = self._codecs[("buffers",)] = MessageCodec(
-                ("buffers",), {"buffers": comp.Identity().bind(self.flat_buffers.dtype, ())},
-                self.flat_buffers.numel(), self.flat_buffers.dtype, self.network.ranks, settings=self._settings)
+        codec = self.codecs.buffers(self.flat_buffers.numel(), self.flat_buffers.dtype)
         (mixed,) = self.network.exchange([self.flat_buffers], self.plan(), self.counter, ALGORITHM, self.channel,
                                          codec=codec).mix()
         self.flat_buffers.copy_(mixed)
 
     def _setup_compression(self, cls, spec, error_feedback, consensus_step, seed) -> None:
-        compressors = comp.resolve(spec, cls.name, cls.streams)
-        lossless = all(c.lossless for c in compressors.values())
-        paper = isinstance(spec, str) and spec.strip().lower() == "paper"
-        self.error_feedback = (not lossless and not paper) if error_feedback is None else bool(error_feedback)
-        if consensus_step is None:
-            consensus_step = min(suggested_consensus_step(c) for c in compressors.values()) \
-                if self.error_feedback else 1.0
-        if not 0 < float(consensus_step) <= 1:
-            raise ValueError(f"consensus_step must be in (0, 1], got {consensus_step!r}")
-        if consensus_step != 1.0 and not self.error_feedback:
-            raise ValueError("consensus_step applies to error feedback only (error_feedback=True)")
-        if not isinstance(seed, int):
-            raise ValueError(f"compression_seed must be an integer, got {seed!r}")
-        sizes = self._tensor_sizes
-        self.compressors = {s: c.bind(self.flat.dtype, sizes) for s, c in compressors.items()}
-        self.consensus_step, self.compression_seed = float(consensus_step), seed
-        streams = " ".join(f"{s}={c.spec}" for s, c in self.compressors.items())
-        self.compression = streams
-        mixed = 0 if self.flat_buffers is None else self.flat_buffers.numel()
-        self._settings = (f"{cls.name} {streams} ef={int(self.error_feedback)} step={self.consensus_step:g} "
-                          f"seed={seed} buffers={mixed}")
-        self._codecs: Dict[tuple, MessageCodec] = {}
-
-    def _codec(self, names: tuple) -> MessageCodec:
-        codec = self._codecs.get(names)
-        if codec is None:
-            unknown = [n for n in names if n not in self.compressors]
-            if unknown:
-                raise RuntimeError(f"{self.algorithm_name} sent undeclared streams {unknown} (declare them in "
-                                   f"its `streams`)")
-            codec = self._codecs[names] = MessageCodec(
-                names, self.compressors, self.numel, self.flat.dtype, self.network.ranks, self.error_feedback,
-                self.consensus_step, self.compression_seed, self._settings)
-        return codec
+        self.codecs = CodecSet(cls.name, cls.streams, spec, error_feedback, consensus_step, seed, self.flat.dtype,
+                               self._flat.tensor_sizes, self.network.ranks,
+                               buffers=0 if self.flat_buffers is None else self.flat_buffers.numel())
+        # the settings as attributes, as before the CodecSet
+        self.compressors, self.compression = self.codecs.compressors, self.codecs.text
+        self.error_feedback, self.consensus_step = self.codecs.error_feedback, self.codecs.consensus_step
+        self.compression_seed = seed
 
     def _make_inner(self):
         if self.inner_name is None:
@@ -321,7 +235,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         """One message to each neighbour with the named (R, d) vectors {stream: tensor}; returns the Inbox."""
         names = tuple(vectors)
         return self.network.exchange(list(vectors.values()), self.plan(), self.counter, ALGORITHM, self.channel,
-                                     codec=self._codec(names))
+                                     codec=self.codecs.get(names))
 
     def fresh_gradient(self) -> torch.Tensor:
         if self._closure is None:
@@ -334,26 +248,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
 
     # -- torch.optim.Optimizer API ----------------------------------------------------------------
     def _gather_gradient(self, out: Optional[torch.Tensor] = None) -> torch.Tensor:
-        for i, (p, ptr) in enumerate(zip(self._params, self._pointers)):
-            if p.data_ptr() != ptr:
-                raise RuntimeError(f"rank {self.rank}: parameter {i} (shape {tuple(p.shape)}) no longer lives in "
-                                   "the optimizer's flat buffer — was the model moved (.to/.cuda) or p.data "
-                                   "replaced after the optimizer was built? Build the optimizer last.")
-        changed = [i for i, p in enumerate(self._params) if not p.requires_grad] + \
-            [i for i, p in enumerate(self._frozen) if p.requires_grad]
-        if changed:
-            raise RuntimeError(f"rank {self.rank}, round {self.round}: {len(changed)} parameter(s) changed "
-                               "requires_grad after the optimizer was built; which parameters travel is fixed "
-                               "at construction: build a new DecentralizedOptimizer (and its state) after "
-                               "freezing or unfreezing")
-        grads = [p.grad for p in self._params]
-        if all(g is None for g in grads):
-            raise RuntimeError(f"rank {self.rank}, round {self.round}: step() found no gradients; "
-                               "call loss.backward() before opt.step()")
+        out = self._flat.gather_gradient(self._flat.grad if out is None else out, self.rank, self.round)
         self.gradient_evaluations += 1
-        out = self._flat_grad if out is None else out
-        torch.cat([(g if g is not None else torch.zeros_like(p)).reshape(self.robots, -1)
-                   for g, p in zip(grads, self._params)], dim=-1, out=out)
         return out
 
     @torch.no_grad()
@@ -442,9 +338,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             "options": {name: getattr(self.algorithm, name) for name in self.algorithm.options},  # informative
             "inner": None if self._inner is None else self._inner.state_dict(),
             "bytes": self.counter.state_dict(),
-            "compression": {"settings": self._settings,
-                            "codecs": {",".join(k): c.state_dict() for k, c in self._codecs.items()
-                                       if not c.plain}},  # a plain codec has no state
+            "compression": self.codecs.state_dict(),  # a plain codec has no state: only the others
         }
         return state
 
@@ -464,6 +358,8 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
         if missing:
             raise ValueError(f"rank {self.rank}: checkpoint's 'decentralized' entry lacks {missing} (saved by another "
                              "version of cocol_dist, or edited?)")
+        saved = extra.get("compression", {"settings": self.codecs.settings, "codecs": {}})
+        self.codecs.check_settings(saved, self.rank)  # before anything is loaded
         super().load_state_dict(state_dict)
         for k in ("round", "local_step", "steps", "gradient_evaluations"):
             setattr(self, k, extra[k])
@@ -473,13 +369,7 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
             self._inner.load_state_dict({**inner, "state": {
                 key: {name: self._as_rows(v) for name, v in entry.items()} for key, entry in inner["state"].items()}})
         self.counter.load_state_dict(extra["bytes"])
-        saved = extra.get("compression", {"settings": self._settings, "codecs": {}})
-        if saved["settings"] != self._settings:
-            raise ValueError(f"rank {self.rank}: checkpoint was saved with compression settings "
-                             f"[{saved['settings']}], this optimizer has [{self._settings}]")
-        self._codecs = {}
-        for key, state in saved["codecs"].items():
-            self._codec(tuple(key.split(","))).load_state_dict(state)
+        self.codecs.load_state_dict(saved, self.rank)
 
     def _as_rows(self, value):
         """A saved per-robot tensor of a one-robot checkpoint from before the team model, (d,) -> (1, d)."""
@@ -490,14 +380,6 @@ class DecentralizedOptimizer(torch.optim.Optimizer):
     def __repr__(self) -> str:
         return (f"DecentralizedOptimizer(algorithm={self.algorithm_name!r}, rank={self.rank}/{self.world_size}, "
                 f"numel={self.numel}, inner={self.inner_name!r}, round={self.round})")
-
-
-def suggested_consensus_step(compressor: comp.Compressor) -> float:
-    """γ for error feedback: 1 where C(x) is close to x, smaller the less of x a message carries
-    (measured on the least-squares and MNIST problems, docs/results/compression.md)."""
-    if isinstance(compressor, (comp.TopK, comp.RandK)):
-        return min(1.0, max(0.05, 5.0 * compressor.fraction))
-    return 1.0  # QSGD too: error feedback already scales it by 1/(1 + ω)
 
 
 __all__ = ["DecentralizedOptimizer", "INNER_OPTIMIZERS", "HEADER_BYTES", "suggested_consensus_step"]
