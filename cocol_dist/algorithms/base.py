@@ -11,6 +11,7 @@ A round is `steps_per_round()` calls to `step()`; the optimizer calls, in order,
 """
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from typing import Callable, Dict, Mapping, Optional, Protocol, Union
 
@@ -54,7 +55,14 @@ class RobotContext(Protocol):
         """Each local robot's number of neighbours this round, an (R, 1) column of θ's dtype."""
 
 
-class Algorithm:
+class Algorithm(abc.ABC):
+    """One robot's side of a decentralized algorithm (R robots at once, row-wise).
+
+    Abstract: a subclass that lacks `local_update` or `vectors_per_round` fails when it is built. Each
+    algorithm module also holds its update as pure functions of tensors (its functional core), which the
+    class calls and the reference tests call directly.
+    """
+
     name: str = ""
     #: hyperparameters besides `lr`, with defaults (the paper codebase's, where it has one)
     hyperparameters: Dict[str, Hyperparameter] = {}
@@ -88,8 +96,9 @@ class Algorithm:
     def on_round_start(self, theta: torch.Tensor, grad: torch.Tensor) -> None:
         pass
 
+    @abc.abstractmethod
     def local_update(self, theta: torch.Tensor, grad: torch.Tensor) -> None:
-        raise NotImplementedError
+        """One local step of the round on θ (in place), given this step's gradient."""
 
     def on_round_end(self, theta: torch.Tensor) -> None:
         pass
@@ -98,9 +107,9 @@ class Algorithm:
         """Gradient evaluations one round costs (documentation and stats)."""
         return self.steps_per_round()
 
+    @abc.abstractmethod
     def vectors_per_round(self) -> int:
         """d-vectors sent to each neighbour per round (for the analytic byte count)."""
-        raise NotImplementedError
 
     def state_dict(self) -> dict:
         return {name: (None if getattr(self, name) is None else getattr(self, name).clone())

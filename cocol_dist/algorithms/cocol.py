@@ -14,7 +14,20 @@ gᵢᵏ⁺¹ is evaluated by the step closure on its own minibatch right after m
 """
 from __future__ import annotations
 
-from .base import Algorithm, clone, non_negative, positive_int
+import torch
+
+from .base import Algorithm, Number, clone, non_negative, positive_int
+
+
+def local_direction(grad: torch.Tensor, theta: torch.Tensor, anchor: torch.Tensor, y: torch.Tensor,
+                    g_anchor: torch.Tensor, mu: Number) -> torch.Tensor:
+    """The inner step's direction  ∇Lᵢ(θ; batch) + (yᵢᵏ − gᵢᵏ) + μ(θ − θᵢᵏ)."""
+    return grad + (y - g_anchor) + mu * (theta - anchor)
+
+
+def tracker_update(y_mixed: torch.Tensor, g_new: torch.Tensor, g_old: torch.Tensor) -> torch.Tensor:
+    """yᵢᵏ⁺¹ = Σⱼ wᵢⱼ yⱼᵏ + gᵢᵏ⁺¹ − gᵢᵏ, given the mixed trackers."""
+    return y_mixed + g_new - g_old
 
 
 class CoCoL(Algorithm):
@@ -34,15 +47,14 @@ class CoCoL(Algorithm):
             g0 = grad if self.tracking_gradient == "reuse" else self.ctx.fresh_gradient()
             self.y, self.g_anchor = clone(g0), clone(g0)
         elif self.tracking_gradient == "reuse":  # this gradient is ∇Lᵢ(θᵢᵏ⁺¹): finish yᵏ⁺¹
-            self.y = self.y_mixed + grad - self.g_anchor
+            self.y = tracker_update(self.y_mixed, grad, self.g_anchor)
             self.g_anchor = clone(grad)
             self.y_mixed = None
         self.anchor = clone(theta)
         self.ctx.reset_inner()
 
     def local_update(self, theta, grad):
-        direction = grad + (self.y - self.g_anchor) + self.ctx.hp("mu") * (theta - self.anchor)
-        self.ctx.inner_step(direction)
+        self.ctx.inner_step(local_direction(grad, theta, self.anchor, self.y, self.g_anchor, self.ctx.hp("mu")))
 
     def on_round_end(self, theta):
         theta_mixed, y_mixed = self.ctx.exchange({"theta": theta, "y": self.y}).mix()
@@ -51,7 +63,7 @@ class CoCoL(Algorithm):
             self.y_mixed = y_mixed  # completed by the next round's first gradient
         else:
             g_new = self.ctx.fresh_gradient()
-            self.y = y_mixed + g_new - self.g_anchor
+            self.y = tracker_update(y_mixed, g_new, self.g_anchor)
             self.g_anchor = clone(g_new)
 
     def gradients_per_round(self):

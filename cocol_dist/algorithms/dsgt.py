@@ -9,7 +9,19 @@ paper's compact count; round 0 sends only the parameters (y⁰ = g⁰ needs no m
 """
 from __future__ import annotations
 
-from .base import Algorithm, clone
+import torch
+
+from .base import Algorithm, Number, clone
+
+
+def tracker_message(y: torch.Tensor, grad: torch.Tensor, g_prev: torch.Tensor) -> torch.Tensor:
+    """yⱼᵏ + gⱼᵏ⁺¹ − gⱼᵏ, what the tracker mixing averages."""
+    return y + grad - g_prev
+
+
+def descent(theta: torch.Tensor, y: torch.Tensor, lr: Number) -> torch.Tensor:
+    """xᵢᵏ − α yᵢᵏ, what the parameter mixing averages."""
+    return theta - lr * y
 
 
 class DSGT(Algorithm):
@@ -23,11 +35,11 @@ class DSGT(Algorithm):
         if self.y is None:
             self.y = clone(grad)
         else:
-            (self.y,) = self.ctx.exchange({"y": self.y + grad - self.g_prev}).mix()
+            (self.y,) = self.ctx.exchange({"y": tracker_message(self.y, grad, self.g_prev)}).mix()
         self.g_prev = clone(grad)
 
     def local_update(self, theta, grad):
-        theta.sub_(self.ctx.hp("lr") * self.y)
+        theta.copy_(descent(theta, self.y, self.ctx.hp("lr")))
 
     def on_round_end(self, theta):
         (theta_mixed,) = self.ctx.exchange({"theta": theta}).mix()

@@ -13,7 +13,27 @@ from __future__ import annotations
 
 import torch
 
-from .base import Algorithm, clone, positive, positive_int
+from .base import Algorithm, Number, clone, positive, positive_int
+
+
+def corrected_gradient(grad: torch.Tensor, correction: torch.Tensor) -> torch.Tensor:
+    """The local step's direction ∇Lᵢ(z; batch) + cᵢ."""
+    return grad + correction
+
+
+def average_corrected_gradient(anchor: torch.Tensor, z: torch.Tensor, step: Number) -> torch.Tensor:
+    """yᵢ = (xᵢᵏ − z) / (T γ), with step = T γ."""
+    return (anchor - z) / step
+
+
+def parameter_message(anchor: torch.Tensor, y: torch.Tensor, step: Number, outer_lr: Number) -> torch.Tensor:
+    """xᵢᵏ − T γ α yᵢ, what the parameter mixing averages."""
+    return anchor - step * outer_lr * y
+
+
+def correction_update(correction: torch.Tensor, y: torch.Tensor, y_mixed: torch.Tensor) -> torch.Tensor:
+    """cᵢ − yᵢ + Σⱼ wᵢⱼ yⱼ."""
+    return correction + (y_mixed - y)
 
 
 class KGT(Algorithm):
@@ -32,14 +52,14 @@ class KGT(Algorithm):
             self.correction = torch.zeros_like(theta)
 
     def local_update(self, theta, grad):
-        self.ctx.inner_step(grad + self.correction)
+        self.ctx.inner_step(corrected_gradient(grad, self.correction))
 
     def on_round_end(self, theta):
         step = self.steps_per_round() * self.ctx.hp("lr")
-        y = (self.anchor - theta) / step
+        y = average_corrected_gradient(self.anchor, theta, step)
         y_mixed, x_mixed = self.ctx.exchange(
-            {"y": y, "theta": self.anchor - step * self.ctx.hp("outer_lr") * y}).mix()
-        self.correction += y_mixed - y
+            {"y": y, "theta": parameter_message(self.anchor, y, step, self.ctx.hp("outer_lr"))}).mix()
+        self.correction = correction_update(self.correction, y, y_mixed)
         theta.copy_(x_mixed)
 
     def vectors_per_round(self):

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import cocol_dist as cd
+from cocol_dist.algorithms import cocol, dinno, dsgt, kgt
 from cocol_dist.quadratic import LeastSquares
 from harness import run_group
 from workers import least_squares_run, make_topology
@@ -119,6 +120,72 @@ def test_multiprocess_trajectories_match_the_equations(kind):
         assert got.shape == expected.shape, alg
         assert torch.allclose(got, expected, atol=1e-12, rtol=1e-10), (alg, (got - expected).abs().max())
         assert (expected[-1] - expected[0]).abs().max() > 1e-3  # the trajectory really moves
+
+
+def functional_core(alg, problem, kind, opts):
+    """The team's trajectory from the algorithms' functional cores (the functions beside each class),
+    all N robots as rows, mixing as matrix products and plain gradient steps."""
+    X = torch.zeros(N, problem.dim, dtype=torch.float64)
+
+    def G(X):
+        return gradients(problem, X)
+
+    out = []
+    if alg == "cocol":
+        y = g = G(X)
+        for k in range(ROUNDS):
+            W, _ = mixing(kind, k)
+            anchor, Z = X.clone(), X.clone()
+            for _ in range(opts["local_steps"]):
+                Z = Z - LR * cocol.local_direction(G(Z), Z, anchor, y, g, opts["mu"])
+            X = W @ Z
+            g_new = G(X)
+            y, g = cocol.tracker_update(W @ y, g_new, g), g_new
+            out.append(X)
+    elif alg == "dinno":
+        dual = torch.zeros_like(X)
+        for k in range(ROUNDS):
+            _, A = mixing(kind, k)
+            rho, degree, heard = dinno.penalty(opts["rho"], opts["rho_scaling"], k), A.sum(1, keepdim=True), A @ X
+            dual = dinno.dual_update(dual, rho, degree, X, heard)
+            pull = dinno.midpoints(degree, X, heard)
+            Z = X.clone()
+            for _ in range(opts["local_steps"]):
+                Z = Z - LR * dinno.local_direction(G(Z), Z, dual, rho, degree, pull)
+            X = Z
+            out.append(X)
+    elif alg == "dsgt":
+        y = g = G(X)
+        for k in range(ROUNDS):
+            W, _ = mixing(kind, k)
+            if k > 0:
+                g_new = G(X)
+                y, g = W @ dsgt.tracker_message(y, g_new, g), g_new
+            X = W @ dsgt.descent(X, y, LR)
+            out.append(X)
+    elif alg == "kgt":
+        step, c = opts["local_steps"] * LR, torch.zeros_like(X)
+        for k in range(ROUNDS):
+            W, _ = mixing(kind, k)
+            Z = X.clone()
+            for _ in range(opts["local_steps"]):
+                Z = Z - LR * kgt.corrected_gradient(G(Z), c)
+            Y = kgt.average_corrected_gradient(X, Z, step)
+            c = kgt.correction_update(c, Y, W @ Y)
+            X = W @ kgt.parameter_message(X, Y, step, opts["outer_lr"])
+            out.append(X)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("kind", ["ring", "random-varying"])
+@pytest.mark.parametrize("alg", ["cocol", "dinno", "dsgt", "kgt"])
+def test_functional_cores_are_the_equations(alg, kind):
+    problem = LeastSquares.random(N)
+    hp = {k: v for k, v in CASES[alg].items() if k != "inner"}
+    expected = reference(alg, problem, kind, hp)
+    got = functional_core(alg, problem, kind, hp)
+    assert torch.allclose(got, expected, atol=1e-12, rtol=1e-10), (alg, (got - expected).abs().max())
+    assert (expected[-1] - expected[0]).abs().max() > 1e-3
 
 
 def _cocol_modes(rank, n):
