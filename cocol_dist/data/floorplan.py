@@ -6,10 +6,11 @@ building. On disk it is the paper's format: an 8-bit grayscale PNG with 0 = free
 * :func:`load_floorplan` / :func:`save_floorplan` read and write that PNG (exact round trip).
 * :func:`generate_floorplan` builds a procedural plan (outer walls, corridors, rooms, doors, one
   connected free space) because the paper's CubiCasa plan is not available offline. It returns a
-  :class:`FloorPlan`, which also lists the room rectangles that trajectory generation visits.
+  :class:`FloorPlan`, which also lists the room rectangles that trajectory generation visits (its
+  cells and doors: :mod:`cocol_dist.data.building_cells`).
 * :func:`grid_axes`, :func:`pixel_to_world`, :func:`world_to_pixel`, :func:`normalized_to_world`,
   :func:`world_to_normalized`: the paper's world frame, in pixels centred on the image, x along the
-  columns and y along the rows.
+  columns and y along the rows (defined in :mod:`cocol_dist.data.frames`, re-exported here).
 * :func:`density_function`: the paper's density, a cubic interpolating spline of the occupancy grid.
 """
 
@@ -24,6 +25,9 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 from scipy import ndimage
 from scipy.interpolate import RectBivariateSpline
+
+from .building_cells import Rect, _Cell, _opening, _shared_walls, _split_rect
+from .frames import grid_axes, normalized_to_world, pixel_to_world, world_to_normalized, world_to_pixel
 
 __all__ = [
     "FREE",
@@ -48,8 +52,6 @@ __all__ = [
 ]
 
 PathLike = Union[str, "os.PathLike[str]"]
-#: (r0, c0, r1, c1): half-open pixel bounds, i.e. ``occupancy[r0:r1, c0:c1]``.
-Rect = Tuple[int, int, int, int]
 
 FREE = 0.0
 OCCUPIED = 1.0
@@ -63,8 +65,6 @@ SPLINE_DEGREE = 3
 # generate_floorplan internals.
 #: Minimum wall left on each side of a door, so a door never opens into a wall junction.
 DOOR_JAMB = 4
-#: Probability that a block smaller than max_room in both directions is not split further.
-BSP_STOP_PROBABILITY = 0.4
 #: The main corridor and the cross corridors are placed within this central band of the building.
 CORRIDOR_BAND = (0.3, 0.7)
 #: Probability that the cross corridor above/below the main corridor exists (at least one always does).
@@ -218,50 +218,6 @@ def save_floorplan(occupancy, path: PathLike) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# World coordinates (spec §4.2)
-
-
-def grid_axes(shape: Sequence[int]) -> Tuple[np.ndarray, np.ndarray]:
-    """(xs, ys): world coordinate of every column and of every row.
-
-    xs = nx * linspace(-0.5, 0.5, nx) and ys = ny * linspace(-0.5, 0.5, ny), as in the paper, so the
-    image spans [-nx/2, nx/2] x [-ny/2, ny/2] with a spacing of n/(n-1), slightly above one pixel.
-    """
-    ny, nx = int(shape[0]), int(shape[1])
-    return nx * np.linspace(-0.5, 0.5, nx), ny * np.linspace(-0.5, 0.5, ny)
-
-
-def pixel_to_world(pixels, shape: Sequence[int]) -> np.ndarray:
-    """(..., 2) pixel (row, col), possibly fractional, to (..., 2) world (x, y)."""
-    ny, nx = int(shape[0]), int(shape[1])
-    rc = np.asarray(pixels, dtype=np.float64)
-    x = nx * (rc[..., 1] / (nx - 1) - 0.5)
-    y = ny * (rc[..., 0] / (ny - 1) - 0.5)
-    return np.stack([x, y], axis=-1)
-
-
-def world_to_pixel(points, shape: Sequence[int]) -> np.ndarray:
-    """(..., 2) world (x, y) to (..., 2) fractional pixel (row, col); inverse of pixel_to_world."""
-    ny, nx = int(shape[0]), int(shape[1])
-    xy = np.asarray(points, dtype=np.float64)
-    col = (xy[..., 0] / nx + 0.5) * (nx - 1)
-    row = (xy[..., 1] / ny + 0.5) * (ny - 1)
-    return np.stack([row, col], axis=-1)
-
-
-def normalized_to_world(points, shape: Sequence[int]) -> np.ndarray:
-    """Waypoint coordinates in [-1, 1] (x_norm, y_norm) to world (x, y): times (nx/2, ny/2)."""
-    ny, nx = int(shape[0]), int(shape[1])
-    return np.asarray(points, dtype=np.float64) * np.array([nx / 2.0, ny / 2.0])
-
-
-def world_to_normalized(points, shape: Sequence[int]) -> np.ndarray:
-    """World (x, y) to waypoint coordinates (x_norm, y_norm): divided by (nx/2, ny/2)."""
-    ny, nx = int(shape[0]), int(shape[1])
-    return np.asarray(points, dtype=np.float64) / np.array([nx / 2.0, ny / 2.0])
-
-
-# ----------------------------------------------------------------------------------------------
 # Density (spec §4.2)
 
 
@@ -303,62 +259,6 @@ def density_function(occupancy) -> DensityFunction:
 
 # ----------------------------------------------------------------------------------------------
 # Procedural floor plans
-
-
-@dataclass
-class _Cell:
-    """A tile of the building: its bounds include its share of the surrounding walls."""
-
-    rect: Rect
-    kind: str  # "room" or "corridor"
-    free: Rect = (0, 0, 0, 0)
-
-
-def _split_rect(rect: Rect, min_cell: int, max_cell: int, rng: np.random.Generator) -> List[Rect]:
-    """Recursive binary space partition of a block into room cells of side in [min_cell, ~max_cell]."""
-    r0, c0, r1, c1 = rect
-    h, w = r1 - r0, c1 - c0
-    can_split = {0: h >= 2 * min_cell, 1: w >= 2 * min_cell}
-    too_big = h > max_cell or w > max_cell
-    if not any(can_split.values()) or (not too_big and rng.random() < BSP_STOP_PROBABILITY):
-        return [rect]
-    if can_split[0] and can_split[1]:
-        axis = 0 if h > w else 1 if w > h else int(rng.integers(2))
-    else:
-        axis = 0 if can_split[0] else 1
-    size = h if axis == 0 else w
-    cut = int(rng.integers(min_cell, size - min_cell + 1))
-    if axis == 0:
-        halves = [(r0, c0, r0 + cut, c1), (r0 + cut, c0, r1, c1)]
-    else:
-        halves = [(r0, c0, r1, c0 + cut), (r0, c0 + cut, r1, c1)]
-    return [leaf for half in halves for leaf in _split_rect(half, min_cell, max_cell, rng)]
-
-
-def _shared_walls(cells: List[_Cell]):
-    """(i, j, axis, lo, hi, wall0, wall1) for every pair of cells that share a wall.
-
-    axis 1: a vertical wall (columns wall0:wall1) with free rows lo:hi on both sides; axis 0: a
-    horizontal wall (rows wall0:wall1) with free columns lo:hi on both sides.
-    """
-    out = []
-    for i, a in enumerate(cells):
-        for j in range(i + 1, len(cells)):
-            b = cells[j]
-            for p, q in ((a, b), (b, a)):  # p left of / above q
-                if p.rect[3] == q.rect[1]:
-                    lo, hi = max(p.free[0], q.free[0]), min(p.free[2], q.free[2])
-                    if hi > lo:
-                        out.append((i, j, 1, lo, hi, p.free[3], q.free[1]))
-                if p.rect[2] == q.rect[0]:
-                    lo, hi = max(p.free[1], q.free[1]), min(p.free[3], q.free[3])
-                    if hi > lo:
-                        out.append((i, j, 0, lo, hi, p.free[2], q.free[0]))
-    return out
-
-
-def _opening(axis: int, lo: int, hi: int, wall0: int, wall1: int) -> Rect:
-    return (wall0, lo, wall1, hi) if axis == 0 else (lo, wall0, hi, wall1)
 
 
 def generate_floorplan(
