@@ -88,17 +88,23 @@ def _robot(rank, n, argv):
     return run(MARLTask(), argv)
 
 
-def test_three_predators_run_cocol_log_its_traffic_and_the_run_can_be_watched(tmp_path):
-    """A short run over gloo with 14 batched worlds: the log's counts and bytes, the config, the video."""
-    out = tmp_path / "run"
-    argv = ["--algorithm", "cocol", "--iterations", "3", "--lr", "1e-3", "--envs", "14", "--out", str(out),
+def _cocol_over_gloo(out, iterations, timeout):
+    """Three predators with CoCoL over gloo, 14 batched worlds; the log rows, after checking their counts and
+    the learning traffic (one round per rollout: each robot sends θ̂ and y, actor + critic, to 2 neighbours)."""
+    argv = ["--algorithm", "cocol", "--iterations", str(iterations), "--lr", "1e-3", "--envs", "14", "--out", str(out),
             "--no-progress"]
-    run_group(_robot, 3, argv, timeout=240, comm_timeout=60)
+    run_group(_robot, 3, argv, timeout=timeout, comm_timeout=60)
     rows = [json.loads(line) for line in open(out / "log.jsonl")]
-    assert len(rows) == 4 and rows[-1]["env_steps"] == 4 * 14 * 50
-    # learning traffic: one round per rollout, each robot sends θ̂ and y (actor + critic) to 2 neighbours
+    assert len(rows) == iterations + 1 and rows[-1]["env_steps"] == (iterations + 1) * 14 * 50
     d = 9477 + 9217
-    assert rows[-1]["bytes"] == 3 * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
+    assert rows[-1]["bytes"] == iterations * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
+    return rows
+
+
+def test_three_predators_run_cocol_log_its_traffic_and_the_run_can_be_watched(tmp_path):
+    """A short run: the log's counts and bytes, the config, and --watch rendering its policies."""
+    out = tmp_path / "run"
+    rows = _cocol_over_gloo(out, iterations=3, timeout=240)
     assert rows[-1]["environment_bytes"] > 0 and rows[-1]["paper_timesteps"] == 4 * rows[-1]["env_steps"]
     config = json.load(open(out / "config.json"))
     assert config["optimizer"]["local_steps"] == 5 and config["data"]["rounds_per_iteration"] == 1
@@ -112,16 +118,8 @@ def test_three_predators_run_cocol_log_its_traffic_and_the_run_can_be_watched(tm
 @pytest.mark.slow
 def test_three_predators_learn_with_cocol(tmp_path):
     """A longer run (seeded, so deterministic) whose reward ends above the random policy's (minutes)."""
-    out = tmp_path / "run"
-    argv = ["--algorithm", "cocol", "--iterations", "50", "--lr", "1e-3", "--envs", "14", "--out", str(out),
-            "--no-progress"]
-    run_group(_robot, 3, argv, timeout=400, comm_timeout=60)
-    rows = [json.loads(line) for line in open(out / "log.jsonl")]
-    assert len(rows) == 51 and rows[-1]["env_steps"] == 51 * 14 * 50
-    rewards = [r["reward_mean"] for r in rows]
+    rewards = [r["reward_mean"] for r in _cocol_over_gloo(tmp_path / "run", iterations=50, timeout=400)]
     assert np.mean(rewards[-10:]) > np.mean(rewards[:10]) + 3.0, rewards
-    d = 9477 + 9217
-    assert rows[-1]["bytes"] == 50 * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
 
 
 def test_the_simulated_team_repeats_the_gloo_run(tmp_path):

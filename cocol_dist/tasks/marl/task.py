@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import os
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -135,54 +135,19 @@ class MARLTask(Task):
                              f"{NUM_PREDATORS} processes (torchrun --nproc_per_node {NUM_PREDATORS}), got {n}")
         from ...optimizer import default_network
         model = ActorCritic()
-        env = make_env(cfg)
-        world = SharedWorld(env, model.actor, rank, NUM_PREDATORS, cfg["seed"],
+        world = SharedWorld(make_env(cfg), model.actor, rank, NUM_PREDATORS, cfg["seed"],
                             network=None if centralized else default_network(), sync=cfg["world_sync"])
-        per = rounds_per_iteration(cfg["algorithm"], cfg["epochs"])
         lr = cfg["optimizer"]["lr"]
         groups = [{"params": list(model.actor.parameters()), "lr": lr},
                   {"params": list(model.critic.parameters()),
                    "lr": self.critic_lr(cfg["algorithm"], lr, cfg["critic_lr"])}]
-        state = {"env_steps": 0}
-
-        def new_rollout():
-            rollout = world.collect(cfg["episodes"])
-            state["env_steps"] += rollout.env_steps
-            state["returns"] = rollout.episode_returns
-            state["batch"] = (rollout.pooled_batch(model.critic) if centralized
-                              else rollout.predator_batch(rank, model.critic))
-
-        new_rollout()  # the first rollout, with θ⁰ (it also gives CoCoL's and DSGT's y⁰ = g⁰)
-
-        def end_round(k):
-            if (k + 1) % per == 0:
-                new_rollout()
-
-        def next_loss():
-            return ppo.ppo_loss(model.actor, model.critic, state["batch"])
-
-        def log_fields():
-            return {"iteration": world.iteration, "env_steps": state["env_steps"],
-                    "paper_timesteps": state["env_steps"] * ppo.AEC_STEPS_PER_CYCLE,
-                    "environment_bytes": world.environment_bytes()}
-
-        def save_state():
-            return {"world": world.state(), "episode_index": env.episode_index, "env_steps": state["env_steps"],
-                    "batch": state["batch"], "returns": state["returns"]}
-
-        def load_state(s):
-            world.load_state(s["world"])
-            env.episode_index = s["episode_index"]
-            state.update(env_steps=s["env_steps"], batch=s["batch"], returns=s["returns"])
-
-        describe = {"source": describe_env(cfg), "episodes": cfg["episodes"], "envs": cfg["envs"],
-                    "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,
-                    "epochs": cfg["epochs"], "actor_parameters": ppo.num_params(model.actor),
-                    "critic_parameters": ppo.num_params(model.critic)}
-        return Robot(model=model, next_loss=next_loss, evaluate=lambda: {"reward": float(np.mean(state["returns"]))},
-                     describe=describe, end_round=end_round, log_fields=log_fields, param_groups=groups,
-                     state=save_state, load_state=load_state)
-
+        # the first rollout, with θ⁰ (it also gives CoCoL's and DSGT's y⁰ = g⁰)
+        rollouts = Rollouts(world, cfg, lambda r: r.pooled_batch(model.critic) if centralized
+                            else r.predator_batch(rank, model.critic))
+        return Robot(model=model, next_loss=lambda: ppo.ppo_loss(model.actor, model.critic, rollouts.batch),
+                     evaluate=lambda: {"reward": rollouts.reward()}, describe=describe_run(cfg, model),
+                     end_round=rollouts.end_round, log_fields=rollouts.log_fields, param_groups=groups,
+                     state=rollouts.state, load_state=rollouts.load_state)
 
     def team(self, cfg, n, vectorize=False):
         """The simulated backend: the three predators in one process, one shared world (no world exchange),
@@ -191,59 +156,78 @@ class MARLTask(Task):
         from ...team import StackedModel
         template = ActorCritic()
         model = StackedModel(template, n)
-        env = make_env(cfg)
         actors, critics = [ppo.Actor() for _ in range(n)], [ppo.Critic() for _ in range(n)]
-        world = SharedWorld(env, template.actor, 0, n, cfg["seed"], team=actors)
-        per = rounds_per_iteration(cfg["algorithm"], cfg["epochs"])
+        world = SharedWorld(make_env(cfg), template.actor, 0, n, cfg["seed"], team=actors)
         lr = cfg["optimizer"]["lr"]
         names = [name for name, _ in template.named_parameters()]
         stacked = dict(zip(names, model.stacked))
         groups = [{"params": [p for k, p in stacked.items() if k.startswith("actor.")], "lr": lr},
                   {"params": [p for k, p in stacked.items() if k.startswith("critic.")],
                    "lr": self.critic_lr(cfg["algorithm"], lr, cfg["critic_lr"])}]
-        state = {"env_steps": 0}
 
-        def sync_modules():
+        def sync_modules():  # the robots act and estimate values with their current weights
             for i in range(n):
                 weights = model.robot_state_dict(i)
                 actors[i].load_state_dict({k[len("actor."):]: v for k, v in weights.items() if k.startswith("actor.")})
                 critics[i].load_state_dict({k[len("critic."):]: v for k, v in weights.items()
                                             if k.startswith("critic.")})
 
-        def new_rollout():
-            sync_modules()
-            rollout = world.collect(cfg["episodes"])
-            state["env_steps"] += rollout.env_steps
-            state["returns"] = rollout.episode_returns
-            state["batches"] = [rollout.predator_batch(i, critics[i]) for i in range(n)]
+        rollouts = Rollouts(world, cfg, lambda r: [r.predator_batch(i, critics[i]) for i in range(n)],
+                            before_collect=sync_modules)
+        return Robot(model=model, next_loss=lambda: model(rollouts.batch).sum(),  # robot i's PPO loss, summed
+                     evaluate=lambda: [{"reward": rollouts.reward()}] * n,
+                     describe=describe_run(cfg, template, "; simulated network, one shared world"),
+                     save=lambda i: model.robot_state_dict(i), end_round=rollouts.end_round,
+                     log_fields=rollouts.log_fields, param_groups=groups, state=rollouts.state,
+                     load_state=rollouts.load_state)
 
-        new_rollout()
 
-        def end_round(k):
-            if (k + 1) % per == 0:
-                new_rollout()
+class Rollouts:
+    """The rollout a robot (or a simulated team) trains on: the first collected at once, the next after
+    the last round of each iteration (so the evaluation that follows sees the updated policy), with the
+    counts the log reports and the state a checkpoint keeps."""
 
-        def next_loss():
-            return model(state["batches"]).sum()  # robot i's PPO loss on its own batch, summed
+    def __init__(self, world: SharedWorld, cfg: dict, make_batch: Callable, before_collect: Optional[Callable] = None):
+        self.world, self.episodes = world, cfg["episodes"]
+        self.make_batch, self.before_collect = make_batch, before_collect
+        self.rounds_per_iteration = rounds_per_iteration(cfg["algorithm"], cfg["epochs"])
+        self.env_steps = 0
+        self.collect()
 
-        def log_fields():
-            return {"iteration": world.iteration, "env_steps": state["env_steps"],
-                    "paper_timesteps": state["env_steps"] * ppo.AEC_STEPS_PER_CYCLE, "environment_bytes": 0}
+    def collect(self) -> None:
+        if self.before_collect is not None:
+            self.before_collect()
+        rollout = self.world.collect(self.episodes)
+        self.env_steps += rollout.env_steps
+        self.returns = rollout.episode_returns
+        self.batch = self.make_batch(rollout)
 
-        def save_state():
-            return {"world": world.state(), "episode_index": env.episode_index, "env_steps": state["env_steps"],
-                    "batches": state["batches"], "returns": state["returns"]}
+    def end_round(self, k: int) -> None:
+        if (k + 1) % self.rounds_per_iteration == 0:
+            self.collect()
 
-        def load_state(s):
-            world.load_state(s["world"])
-            env.episode_index = s["episode_index"]
-            state.update(env_steps=s["env_steps"], batches=s["batches"], returns=s["returns"])
+    def reward(self) -> float:
+        """The mean over the rollout's episodes of the predators' summed reward (the paper's avg_ep_rews)."""
+        return float(np.mean(self.returns))
 
-        describe = {"source": describe_env(cfg) + "; simulated network, one shared world", "episodes": cfg["episodes"],
-                    "envs": cfg["envs"], "episode_steps": cfg["episode_steps"], "rounds_per_iteration": per,
-                    "epochs": cfg["epochs"], "actor_parameters": ppo.num_params(template.actor),
-                    "critic_parameters": ppo.num_params(template.critic)}
-        return Robot(model=model, next_loss=next_loss,
-                     evaluate=lambda: [{"reward": float(np.mean(state["returns"]))}] * n, describe=describe,
-                     save=lambda i: model.robot_state_dict(i), end_round=end_round, log_fields=log_fields,
-                     param_groups=groups, state=save_state, load_state=load_state)
+    def log_fields(self) -> dict:
+        return {"iteration": self.world.iteration, "env_steps": self.env_steps,
+                "paper_timesteps": self.env_steps * ppo.AEC_STEPS_PER_CYCLE,
+                "environment_bytes": self.world.environment_bytes()}
+
+    def state(self) -> dict:
+        return {"world": self.world.state(), "episode_index": self.world.env.episode_index,
+                "env_steps": self.env_steps, "batch": self.batch, "returns": self.returns}
+
+    def load_state(self, state: dict) -> None:
+        self.world.load_state(state["world"])
+        self.world.env.episode_index = state["episode_index"]
+        self.env_steps, self.batch, self.returns = state["env_steps"], state["batch"], state["returns"]
+
+
+def describe_run(cfg: dict, model: ActorCritic, note: str = "") -> dict:
+    """The data facts config.json records for a MARL run."""
+    return {"source": describe_env(cfg) + note, "episodes": cfg["episodes"], "envs": cfg["envs"],
+            "episode_steps": cfg["episode_steps"],
+            "rounds_per_iteration": rounds_per_iteration(cfg["algorithm"], cfg["epochs"]), "epochs": cfg["epochs"],
+            "actor_parameters": ppo.num_params(model.actor), "critic_parameters": ppo.num_params(model.critic)}
