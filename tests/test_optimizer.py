@@ -1,4 +1,6 @@
 """DecentralizedOptimizer as a torch.optim.Optimizer: resume, schedulers, param groups, clear errors."""
+import copy
+
 import pytest
 import torch
 
@@ -372,3 +374,55 @@ def test_buffers_without_floating_point_tensors_are_refused():
     with pytest.raises(ValueError, match="no floating-point buffers"):
         cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(2), lr=0.1,
                                   network=cd.SimNetwork(2), buffers=[torch.zeros(3, dtype=torch.long)])
+
+
+def _sim_cocol(n=3):
+    theta = torch.nn.Parameter(torch.ones(n, 4, dtype=torch.float64))
+    opt = cd.DecentralizedOptimizer([theta], algorithm="cocol", topology=cd.topology.ring(n), lr=0.1,
+                                    network=cd.SimNetwork(n))
+    for _ in range(3):
+        opt.zero_grad()
+        (theta ** 2).sum().backward()
+        opt.step()
+    return theta, opt
+
+
+def test_a_checkpoint_missing_an_entry_is_a_value_error_naming_it():
+    _, opt = _sim_cocol()
+    state = opt.state_dict()
+    del state["decentralized"]["steps"], state["decentralized"]["bytes"]
+    with pytest.raises(ValueError, match=r"rank 0: checkpoint's 'decentralized' entry lacks \['steps', 'bytes'\]"):
+        opt.load_state_dict(state)
+
+
+def _legacy_checkpoint(rank, n):
+    """A one-robot checkpoint as saved before the team model: per-robot tensors (d,), the ByteCounter's
+    own state, must resume to the same trajectory as the uninterrupted run."""
+    def build():
+        theta = torch.nn.Parameter(torch.zeros(3, dtype=torch.float64))
+        return theta, cd.DecentralizedOptimizer([theta], algorithm="cocol", topology=cd.topology.ring(n), lr=0.1)
+
+    def run(theta, opt, steps):
+        for _ in range(steps):
+            opt.zero_grad()
+            ((theta - rank) ** 2).sum().backward()
+            opt.step()
+    theta, opt = build()
+    run(theta, opt, 4)
+    state = copy.deepcopy(opt.state_dict())
+    saved_theta = theta.detach().clone()
+    run(theta, opt, 4)
+    extra = state["decentralized"]
+    extra["algorithm_state"] = {k: None if v is None else v.reshape(-1) for k, v in extra["algorithm_state"].items()}
+    for entry in extra["inner"]["state"].values():
+        entry.update({k: v.reshape(-1) for k, v in entry.items() if v.dim() == 2})
+    extra["bytes"] = extra["bytes"]["robots"][0]
+    again, resumed = build()
+    again.data.copy_(saved_theta)
+    resumed.load_state_dict(state)
+    run(again, resumed, 4)
+    return torch.equal(again, theta), resumed.stats()["bytes_sent"] == opt.stats()["bytes_sent"]
+
+
+def test_a_one_robot_checkpoint_from_before_the_team_model_resumes():
+    assert run_group(_legacy_checkpoint, 2) == [(True, True), (True, True)]

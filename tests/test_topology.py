@@ -569,3 +569,31 @@ def test_random_is_static_and_random_varying_is_redrawn():
 def test_unknown_topology_name_lists_the_valid_ones():
     with pytest.raises(TopologyError, match=r"unknown topology 'disk'; valid names: ring, complete, .*random-varying"):
         cd_topology.from_name("disk", 4)
+
+
+# ---------------------------------------------------------------- the round cache
+
+
+def test_cached_schedule_computes_each_round_once_and_freezes_it():
+    calls = []
+
+    def disk_of_round(r):
+        calls.append(r)
+        return ring(4) if r % 2 else complete(4)
+
+    sched = cd_topology.cached_schedule(disk_of_round, size=2)
+    assert sched.time_varying and as_schedule(sched) is sched
+    assert sched(1) is sched(1) and calls == [1]
+    assert nx.is_frozen(sched(1))
+    sched(2), sched(3)
+    sched(1)  # evicted by rounds 2 and 3: computed again, the same graph
+    assert calls == [1, 2, 3, 1] and edge_set(sched(1)) == edge_set(ring(4))
+    with pytest.raises(TopologyError, match="callable round -> graph"):
+        cd_topology.cached_schedule(ring(3))
+
+
+def test_round_cache_pickles_without_its_values():
+    cache = cd_topology.RoundCache(abs, size=3)
+    assert cache(-4) == 4
+    copy = pickle.loads(pickle.dumps(cache))
+    assert copy(-5) == 5 and copy.size == 3
