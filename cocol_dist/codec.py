@@ -244,23 +244,6 @@ def neighbor_sum_row(rank: int, neighbors: Sequence[int], own: torch.Tensor, rec
     return n * own + gamma * (acc - n * public)
 
 
-class OnDevice:
-    """An inbox (gloo's or a simulated team's) whose results go back to the device and shape of the
-    vectors that were sent: messages are encoded and mixed on the CPU."""
-
-    def __init__(self, inbox, like: Sequence[torch.Tensor]):
-        self.inbox, self.like, self.plan = inbox, like, inbox.plan
-
-    def _home(self, values: Sequence[torch.Tensor]) -> List[torch.Tensor]:
-        return [v.to(x.device).view(x.shape) for v, x in zip(values, self.like)]
-
-    def mix(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.mix())
-
-    def neighbor_sum(self) -> List[torch.Tensor]:
-        return self._home(self.inbox.neighbor_sum())
-
-
 def suggested_consensus_step(compressor: Compressor) -> float:
     """γ for error feedback: 1 where C(x) is close to x, smaller the less of x a message carries
     (measured on the least-squares and MNIST problems, docs/results/compression.md)."""

@@ -16,62 +16,17 @@ from __future__ import annotations
 
 from typing import Dict
 
-from .graphs import (
-    TopologyError,
-    algebraic_connectivity,
-    check_graph,
-    complete,
-    disk,
-    graph_hash,
-    grid,
-    line,
-    random_geometric,
-    ring,
-    star,
-)
+from .graphs import (TopologyError, algebraic_connectivity, check_graph, complete, disk, graph_hash, grid, line,
+                     random_geometric, ring, star)
 from .mixing import metropolis_row, metropolis_weights
-from .schedules import (
-    Resampled,
-    RoundCache,
-    Schedule,
-    Static,
-    TimeVarying,
-    UnreliableLinks,
-    as_schedule,
-    cached_schedule,
-    random_geometric_schedule,
-    resampled,
-    unreliable,
-)
+from .schedules import (Resampled, RoundCache, Schedule, Static, TimeVarying, UnreliableLinks, as_schedule,
+                        cached_schedule, random_geometric_schedule, resampled, unreliable)
 
-__all__ = [
-    "TOPOLOGIES",
-    "from_name",
-    "TopologyError",
-    "ring",
-    "complete",
-    "star",
-    "line",
-    "grid",
-    "disk",
-    "algebraic_connectivity",
-    "random_geometric",
-    "metropolis_weights",
-    "metropolis_row",
-    "Schedule",
-    "Static",
-    "TimeVarying",
-    "Resampled",
-    "resampled",
-    "random_geometric_schedule",
-    "UnreliableLinks",
-    "unreliable",
-    "as_schedule",
-    "RoundCache",
-    "cached_schedule",
-    "graph_hash",
-    "check_graph",
-]
+# the names of graphs.py, schedules.py and the two Metropolis helpers of mixing.py, as one module
+__all__ = ["TOPOLOGIES", "from_name", "TopologyError", "ring", "complete", "star", "line", "grid", "disk",
+           "algebraic_connectivity", "random_geometric", "metropolis_weights", "metropolis_row", "Schedule",
+           "Static", "TimeVarying", "Resampled", "resampled", "random_geometric_schedule", "UnreliableLinks",
+           "unreliable", "as_schedule", "RoundCache", "cached_schedule", "graph_hash", "check_graph"]
 
 
 TOPOLOGIES: Dict[str, str] = {
