@@ -1,9 +1,10 @@
 """The exchange path: the only module that sends or receives over torch.distributed.
 
 One call to `ProcessGroupNetwork.exchange` is one message to each neighbour of this round's graph, and
-one message is one gloo send: a 48-byte header (round, sender, graph hash, channel, message kind, payload
-size, flags) followed by the payload, one contiguous byte buffer holding every stream the algorithm sends
-(e.g. θ̂ and y), each encoded by its compressor (`codec.py`). Every compressor's size is fixed by its
+one message is one gloo send: a 48-byte header (round, sender, graph hash, channel and its name
+fingerprint, message kind, payload size, flags; `wire.py`) followed by the payload, one contiguous byte
+buffer holding every stream the algorithm sends (e.g. θ̂ and y), each encoded by its compressor
+(`codec.py`). Every compressor's size is fixed by its
 settings and d, so the receiver posts a receive of exactly the right size; the header is checked before
 the payload is used.
 
