@@ -118,7 +118,7 @@ def test_stop_at_ends_the_run_at_the_first_evaluation_reaching_the_target(mnist_
 def test_backend_flags_are_checked(mnist_dir, tmp_path, argv, text):
     errors = run_group(_mnist, 1, ["--rounds", "1", "--data-dir", mnist_dir, "--out", str(tmp_path / "x")] + argv,
                        timeout=60, expect_failure=True)
-    assert errors[0][0] == "SystemExit" and text in errors[0][1]
+    assert errors[0][0] == "UsageError" and text in errors[0][1]
 
 
 def test_stacked_model_and_sim_network_check_their_arguments():

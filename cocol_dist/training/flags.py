@@ -11,6 +11,7 @@ from .. import runtime, topology as topo
 from ..algorithms import ALGORITHMS
 from ..compression import CompressionError, check_spec
 from ..errors import UsageError
+from .optimizers import dry_run_optimizer
 from .task import CENTRALIZED, Task
 
 # Every flag of the runner and of the library's tasks, declared once: True when it changes the run's
@@ -226,7 +227,6 @@ def check_flags(task: Task, args: argparse.Namespace) -> List[str]:
     """Every check that needs neither a process group nor data. Every rank runs it before the group
     starts, so bad flags stop all robots at once, the same way. Raises UsageError; returns warnings
     (for rank 0 to print)."""
-    from .optimizers import dry_run_optimizer
     if args.rounds < 1 or args.eval_every < 1 or args.checkpoint_every < 0 or (
             args.threads is not None and args.threads < 1):
         raise UsageError("--rounds, --eval-every and --threads must be >= 1, --checkpoint-every >= 0")
