@@ -221,3 +221,13 @@ def test_centralized_optimizer_counts_rounds_follows_the_schedule_and_resumes():
     assert other.steps == opt.steps == 7 and torch.equal(other.flat, opt.flat)
     with pytest.raises(ValueError, match="lr must be a positive number, got 0"):
         runner.CentralizedOptimizer(model.parameters(), lr=0)
+
+
+def test_a_task_without_a_team_refuses_the_simulated_backend_by_name():
+    class Alone(runner.Task):
+        name = "alone"
+        metrics = ("loss",)
+
+    args = runner.build_parser(Alone()).parse_args(["--backend", "sim", "--robots", "2"])
+    with pytest.raises(UsageError, match="the alone task has no simulated-network version"):
+        runner.check_flags(Alone(), args)

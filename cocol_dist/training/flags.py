@@ -236,6 +236,9 @@ def check_flags(task: Task, args: argparse.Namespace) -> List[str]:
     if args.backend != "gloo":
         if centralized:
             raise UsageError("--algorithm centralized runs as one process; it takes no --backend sim")
+        if type(task).team is Task.team:  # a task offers the simulated backend by defining team()
+            raise UsageError(f"the {task.name} task has no simulated-network version (it defines no team()); "
+                             "start its robots with torchrun")
         if not args.robots or args.robots < 1:
             raise UsageError("--backend sim needs --robots N (N >= 1)")
     n = team_size(args)
