@@ -107,27 +107,35 @@ class Metropolis(MixingRule):
 
 
 class CustomMatrix(MixingRule):
-    """A ``graph -> N×N matrix`` callable, validated every time a row is taken.
+    """A ``graph -> N×N matrix`` callable, validated for every row taken.
 
-    Only the row a robot asks for is used, but the column sums are checked on the whole matrix: gradient
-    tracking keeps Σᵢ yᵢ = Σᵢ gᵢ only with a doubly stochastic W. The matrix of the last graph is kept,
-    so a simulated team's N rows cost one call.
+    Only the rows a process asks for are used, but the column sums are checked on the whole matrix:
+    gradient tracking keeps Σᵢ yᵢ = Σᵢ gᵢ only with a doubly stochastic W. `rows` calls the callable
+    once for all the rows it returns (a simulated team's N).
     """
 
     def __init__(self, fn: Callable[[nx.Graph], np.ndarray]):
         if not callable(fn):
             raise TopologyError(f"weights must be a callable graph -> N×N matrix, got {type(fn).__name__}")
         self.fn = fn
-        self._last: Optional[tuple] = None  # (graph, its matrix)
-
-    def _matrix_of(self, graph: nx.Graph) -> np.ndarray:
-        if self._last is None or self._last[0] is not graph:
-            self._last = (graph, np.asarray(self.fn(graph), dtype=np.float64))
-        return self._last[1]
 
     def row(self, graph, i, round=None):
+        return self.rows(graph, (i,), round)[0]
+
+    def rows(self, graph, ranks, round=None):
+        w = np.asarray(self.fn(graph), dtype=np.float64)
+        return tuple(self._checked_row(graph, w, i, round) for i in ranks)
+
+    def matrix(self, graph, round=None):
+        n = graph.number_of_nodes()
+        w = np.asarray(self.fn(graph), dtype=np.float64)
+        for i in range(n):
+            self._checked_row(graph, w, i, round)
+        return w.copy()
+
+    @staticmethod
+    def _checked_row(graph: nx.Graph, w: np.ndarray, i: int, round: Optional[int]) -> Row:
         prefix = "" if round is None else f"round {round}: "
-        w = self._matrix_of(graph)
         n = graph.number_of_nodes()
         if w.shape != (n, n):
             raise TopologyError(f"{prefix}mixing matrix has shape {w.shape}, expected ({n}, {n})")

@@ -26,7 +26,7 @@ def test_uniform_is_the_exact_average_on_the_complete_graph_only():
         rule.row(cd.topology.ring(4), 0, round=3)
 
 
-def test_a_custom_matrix_is_computed_once_per_graph_and_checked_per_row():
+def test_a_custom_matrix_is_computed_once_for_a_teams_rows_and_checked_per_row():
     calls = []
 
     def lazy(graph):
@@ -36,7 +36,9 @@ def test_a_custom_matrix_is_computed_once_per_graph_and_checked_per_row():
 
     rule, graph = CustomMatrix(lazy), cd.topology.ring(6)
     rows = rule.rows(graph, range(6), round=0)
-    assert len(calls) == 1 and np.allclose(rule.matrix(graph), lazy(graph))
+    assert len(calls) == 1 and np.array_equal(rule.matrix(graph), lazy(graph))
+    graph.remove_edge(0, 1)  # the same graph object, changed: its rows follow, nothing stale is kept
+    assert sorted(rule.row(graph, 0)) == [0, 5] and len(calls) == 4
     assert rows[0][0] == pytest.approx(0.5 + 0.5 / 3)
     with pytest.raises(cd.TopologyError, match="round 1: mixing matrix has shape \\(3, 3\\), expected \\(6, 6\\)"):
         CustomMatrix(lambda g: np.eye(3)).row(graph, 0, round=1)
