@@ -58,3 +58,23 @@ def test_ranks_that_name_the_same_channel_differently_are_stopped_at_the_hello()
     assert name == "MessageMismatch", (name, msg)
     assert re.search(r"rank 0 and rank 1 registered different message channels as id \d+: 'policy of rank 0' "
                      r"here", msg), msg
+
+
+def _wrong_fingerprint(rank, n):
+    from cocol_dist import network
+    if rank == 1:  # its hello is right, its messages name another channel
+        good = network.pack_header
+        network.pack_header = lambda *a, fingerprint=0, **k: good(*a, fingerprint=fingerprint ^ 1, **k)
+    theta = torch.nn.Parameter(torch.ones(4))
+    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1)
+    opt.zero_grad()
+    theta.sum().backward()
+    opt.step()
+
+
+def test_a_message_naming_another_channel_is_refused_before_its_payload_is_read():
+    errors = run_group(_wrong_fingerprint, 2, timeout=60, comm_timeout=5, expect_failure=True)
+    name, msg = errors[0]
+    assert name == "MessageMismatch", (name, msg)
+    assert re.search(r"rank 0 and rank 1 registered different message channels as id \d+ \('optimizer \d+' "
+                     r"here\)", msg), msg
