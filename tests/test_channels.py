@@ -43,38 +43,28 @@ def test_every_optimizer_registers_its_own_pair_of_channels():
     assert re.fullmatch(r"optimizer \d+", default.channel.name)
 
 
-def _named_differently(rank, n):
-    theta = torch.nn.Parameter(torch.ones(4))
-    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1,
-                                    channel=f"policy of rank {rank}")  # the same id, another name
-    opt.zero_grad()
-    theta.sum().backward()
-    opt.step()
-
-
-def test_ranks_that_name_the_same_channel_differently_are_stopped_at_the_hello():
-    errors = run_group(_named_differently, 2, timeout=60, comm_timeout=5, expect_failure=True)
-    name, msg = errors[0]
-    assert name == "MessageMismatch", (name, msg)
-    assert re.search(r"rank 0 and rank 1 registered different message channels as id \d+: 'policy of rank 0' "
-                     r"here", msg), msg
-
-
-def _wrong_fingerprint(rank, n):
+def _one_dsgd_step(rank, n, fault):
+    """One gloo exchange of a two-robot team; rank 1 names its channel differently ("name"), or sends
+    headers with another channel's fingerprint after a correct hello ("fingerprint")."""
     from cocol_dist import network
-    if rank == 1:  # its hello is right, its messages name another channel
+    if rank == 1 and fault == "fingerprint":
         good = network.pack_header
         network.pack_header = lambda *a, fingerprint=0, **k: good(*a, fingerprint=fingerprint ^ 1, **k)
     theta = torch.nn.Parameter(torch.ones(4))
-    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1)
+    name = f"policy of rank {rank}" if fault == "name" else None  # the same id, another name
+    opt = cd.DecentralizedOptimizer([theta], algorithm="dsgd", topology=cd.topology.ring(n), lr=0.1, channel=name)
     opt.zero_grad()
     theta.sum().backward()
     opt.step()
 
 
-def test_a_message_naming_another_channel_is_refused_before_its_payload_is_read():
-    errors = run_group(_wrong_fingerprint, 2, timeout=60, comm_timeout=5, expect_failure=True)
+@pytest.mark.parametrize("fault,expected", [
+    ("name", r"rank 0 and rank 1 registered different message channels as id \d+: 'policy of rank 0' here"),
+    ("fingerprint", r"rank 0 and rank 1 registered different message channels as id \d+ \('optimizer \d+' here\)"),
+])
+def test_ranks_whose_channels_differ_by_name_are_stopped_naming_the_channel(fault, expected):
+    """At the hello when the names differ; at the header when only a message names another channel."""
+    errors = run_group(_one_dsgd_step, 2, fault, timeout=60, comm_timeout=5, expect_failure=True)
     name, msg = errors[0]
     assert name == "MessageMismatch", (name, msg)
-    assert re.search(r"rank 0 and rank 1 registered different message channels as id \d+ \('optimizer \d+' "
-                     r"here\)", msg), msg
+    assert re.search(expected, msg), msg
