@@ -2,10 +2,12 @@
 
 import json
 import math
+import re
 
 import pytest
 
 from cocol_dist import links, runner
+from cocol_dist.errors import UsageError
 from cocol_dist.links import Link, LinkError, LinkModel, TeamClock, parse_delay, parse_rate
 from cocol_dist.tasks.mnist import MNISTTask
 from synthetic import write_mnist_test_set
@@ -142,7 +144,6 @@ def test_link_flags_are_refused_where_there_is_no_simulated_team(mnist_dir, tmp_
     for extra, text in ((["--link-rate", "1mbit"], "--link-rate: the link model prices a simulated team"),
                         (["--backend", "sim", "--robots", "2", "--link-delay", "5ms"], "without a link"),
                         (["--backend", "sim", "--robots", "2", "--link-rate", "fast"], "link rate 'fast'")):
-        with pytest.raises(SystemExit) as exc:
+        with pytest.raises(UsageError, match=re.escape(text)):
             runner.run(MNISTTask(), ["--split", "two-classes", "--rounds", "2", "--data-dir", str(mnist_dir),
                                      "--out", str(tmp_path / "x"), *extra])
-        assert text in str(exc.value.code)

@@ -2,19 +2,22 @@
 
 An algorithm sees flat vectors only (θ, the step's gradient) and a small context (`RobotContext`): the
 hyperparameters, an inner optimizer step, `exchange(vectors)` for this round's neighbours, and
-`fresh_gradient()` for a closure-evaluated gradient. It never touches torch.distributed.
+`fresh_gradient()` for a closure-evaluated gradient. It never touches torch.distributed, and never asks
+which backend it runs on: every vector is (R, d), the R robots of this process (1 for a gloo process, N
+for a simulated team) along dim 0, and every operation is row-wise.
 
 A round is `steps_per_round()` calls to `step()`; the optimizer calls, in order,
 `on_round_start` (first step of a round), `local_update` (every step), `on_round_end` (last step).
 """
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 from typing import Callable, Dict, Mapping, Optional, Protocol, Union
 
 import torch
 
-from ..network import Inbox
+from ..exchange import Inbox
 
 Number = Union[float, torch.Tensor]
 
@@ -48,10 +51,18 @@ class RobotContext(Protocol):
     def reset_inner(self) -> None: ...
     def exchange(self, vectors: Mapping[str, torch.Tensor]) -> Inbox: ...
     def fresh_gradient(self) -> torch.Tensor: ...
-    def degree(self) -> int: ...
+    def degree(self) -> torch.Tensor:
+        """Each local robot's number of neighbours this round, an (R, 1) column of θ's dtype."""
 
 
-class Algorithm:
+class Algorithm(abc.ABC):
+    """One robot's side of a decentralized algorithm (R robots at once, row-wise).
+
+    Abstract: a subclass that lacks `local_update` or `vectors_per_round` fails when it is built. Each
+    algorithm module also holds its update as pure functions of tensors (its functional core), which the
+    class calls and the reference tests call directly.
+    """
+
     name: str = ""
     #: hyperparameters besides `lr`, with defaults (the paper codebase's, where it has one)
     hyperparameters: Dict[str, Hyperparameter] = {}
@@ -85,8 +96,9 @@ class Algorithm:
     def on_round_start(self, theta: torch.Tensor, grad: torch.Tensor) -> None:
         pass
 
+    @abc.abstractmethod
     def local_update(self, theta: torch.Tensor, grad: torch.Tensor) -> None:
-        raise NotImplementedError
+        """One local step of the round on θ (in place), given this step's gradient."""
 
     def on_round_end(self, theta: torch.Tensor) -> None:
         pass
@@ -95,9 +107,9 @@ class Algorithm:
         """Gradient evaluations one round costs (documentation and stats)."""
         return self.steps_per_round()
 
+    @abc.abstractmethod
     def vectors_per_round(self) -> int:
         """d-vectors sent to each neighbour per round (for the analytic byte count)."""
-        raise NotImplementedError
 
     def state_dict(self) -> dict:
         return {name: (None if getattr(self, name) is None else getattr(self, name).clone())

@@ -12,18 +12,18 @@ from typing import Dict, List, Optional, Sequence, Union
 
 import numpy as np
 
+from ..training.flags import NOT_DISTINGUISHING
 from .axes import TIME, TIME_AXES, X_AXES, time_axis
 from .errors import ReportError, ReportWarning
 
 CONFIG = "config.json"
 LOG = "log.jsonl"
-# Config keys that do not make two runs different experiments: the seed itself, bookkeeping flags (those a run
-# may change on resume), and descriptions that follow from the seed (random graph, data shards) or the machine.
 SEED_KEY = "seed"
 CENTRALIZED = "centralized"  # config["algorithm"] of a centralized run (cocol_dist.runner.CENTRALIZED)
-_NOT_DISTINGUISHING = frozenset({SEED_KEY, "label", "out", "resume", "no_progress", "consensus_error", "eval_every",
-                                 "stop_at", "checkpoint_every", "timeout", "data_dir", "download", "no_download",
-                                 "graph", "data", "versions"})
+# Config keys that do not make two runs different experiments: the seed itself, the flags that do not change
+# results (one declaration, cocol_dist.training.flags, shared with resume), and descriptions that follow from
+# the seed (random graph, data shards) or the machine.
+_NOT_DISTINGUISHING = NOT_DISTINGUISHING | {SEED_KEY}
 
 PathLike = Union[str, "os.PathLike[str]"]
 
