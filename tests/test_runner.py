@@ -1,5 +1,6 @@
 """Pieces of the shared runner that need no processes."""
 
+import copy
 import json
 import os
 
@@ -7,6 +8,7 @@ import pytest
 import torch
 
 from cocol_dist import runner, runtime
+from cocol_dist.errors import UsageError
 from cocol_dist.tasks.mnist import MNISTTask
 from synthetic import write_mnist_test_set
 
@@ -64,13 +66,13 @@ def test_every_optimizer_and_compression_flag_reaches_the_optimizer_under_its_ow
     parser = runner.build_parser(MNISTTask())
     groups = [g for g in parser._action_groups if g.title.startswith(("optimizer", "compression"))]
     assert len(groups) == 2
-    assert runner._OPTIMIZER_FLAGS == tuple(a.dest for g in groups for a in g._group_actions)
+    assert runner.OPTIMIZER_FLAGS == tuple(a.dest for g in groups for a in g._group_actions)
     args = parser.parse_args(["--algorithm", "cocol", "--mu", "0.25", "--compression", "qsgd:8",
                               "--consensus-step", "0.5", "--tracking-gradient", "fresh"])
     cfg = runner.optimizer_config(MNISTTask(), args)
     assert (cfg["mu"], cfg["compression"], cfg["consensus_step"], cfg["tracking_gradient"]) == (
         0.25, "qsgd:8", 0.5, "fresh")
-    with pytest.raises(SystemExit, match="--rho-scaling does not apply to --algorithm cocol"):
+    with pytest.raises(UsageError, match="--rho-scaling does not apply to --algorithm cocol"):
         runner.optimizer_config(MNISTTask(), parser.parse_args(["--rho-scaling", "2"]))
 
 
@@ -80,7 +82,7 @@ def test_every_float_flag_refuses_nan_and_inf_by_name():
     assert {"--lr", "--mu", "--timeout", "--link-failure"} <= {a.option_strings[0] for a in floats}
     for action in floats:  # every float flag, including ones added after this test was written
         for bad in ("nan", "inf"):
-            with pytest.raises(SystemExit, match=rf"argument {action.option_strings[0]}: expected a finite number, "
+            with pytest.raises(UsageError, match=rf"argument {action.option_strings[0]}: expected a finite number, "
                                                  rf"got '{bad}' \(see mnist.py --help\)"):
                 parser.parse_args([action.option_strings[0], bad])
 
@@ -125,8 +127,8 @@ def test_bad_flags_end_every_rank_before_the_group_starts_one_line_from_rank_0(m
 def test_the_centralized_reference_checks_its_flags_too(mnist_dir):
     parser = runner.build_parser(MNISTTask())
     for argv, text in ((["--lr", "0"], "lr must be a positive number, got 0.0"),
-                       (["--local-steps", "0"], "--local-steps must be an integer >= 1, got 0")):
-        with pytest.raises(SystemExit, match=text):
+                       (["--local-steps", "0"], "centralized: local_steps must be an integer >= 1, got 0")):
+        with pytest.raises(UsageError, match=text):
             runner.check_flags(MNISTTask(), parser.parse_args(["--algorithm", "centralized", "--data-dir", mnist_dir]
                                                               + argv))
 
@@ -138,7 +140,7 @@ def test_a_run_directory_that_holds_a_run_is_refused_before_the_group_starts(mon
     monkeypatch.setenv("WORLD_SIZE", "3")
     monkeypatch.setenv("RANK", "2")  # not only rank 0, which writes the log, refuses it
     args = runner.build_parser(MNISTTask()).parse_args(["--data-dir", mnist_dir, "--split", "iid", "--out", str(out)])
-    with pytest.raises(SystemExit, match="log.jsonl already holds a run; choose another --out or pass --resume"):
+    with pytest.raises(UsageError, match="log.jsonl already holds a run; choose another --out or pass --resume"):
         runner.check_flags(MNISTTask(), args)
     args.resume = True
     assert runner.check_flags(MNISTTask(), args) == []
@@ -168,3 +170,64 @@ def test_the_last_line_reports_the_final_accuracy_and_the_megabytes(capsys, mnis
             f"{row['bytes'] / 1e6:.2f} MB sent by all robots (+ {row['monitor_bytes'] / 1e6:.2f} MB of monitoring)"
             ) in last
     assert row["bytes"] > 0 and last.endswith(f"log: {os.path.join(out_dir, 'log.jsonl')}")
+
+
+# -- the flag declaration and the centralized optimizer ---------------------------------------------
+
+
+def test_every_flag_of_every_task_is_declared_once_with_whether_it_changes_results():
+    from cocol_dist.tasks.mapping import MappingTask
+    from cocol_dist.tasks.marl import MARLTask
+    dests = {a.dest for task in (MNISTTask(), MappingTask(), MARLTask())
+             for a in runner.build_parser(task)._actions if a.dest != "help"}
+    assert dests == set(runner.FLAG_CHANGES_RESULTS)
+    assert runner.RESUMABLE_FLAGS == {k for k, v in runner.FLAG_CHANGES_RESULTS.items() if not v}
+    assert {"out", "resume", "threads", "scan_cache"} <= runner.RESUMABLE_FLAGS
+    assert "seed" in runner.NOT_DISTINGUISHING and "seed" not in runner.RESUMABLE_FLAGS
+    assert runner.RESUMABLE_FLAGS <= runner.NOT_DISTINGUISHING and "lr" not in runner.NOT_DISTINGUISHING
+
+
+def test_centralized_optimizer_counts_rounds_follows_the_schedule_and_resumes():
+    def make():
+        torch.manual_seed(0)
+        model = torch.nn.Linear(3, 1)
+        opt = runner.CentralizedOptimizer(model.parameters(), lr=0.1, local_steps=2)
+        return model, opt, torch.optim.lr_scheduler.LambdaLR(opt, runner.log_decay(0.1, 0.01, 5))
+
+    def closure(model, opt):
+        opt.zero_grad()
+        loss = model(torch.ones(4, 3)).pow(2).mean()
+        loss.backward()
+        return loss
+
+    model, opt, schedule = make()
+    for k in range(3):  # three rounds of two steps
+        opt.step(lambda: closure(model, opt))
+        assert not opt.round_completed
+        opt.step(lambda: closure(model, opt))
+        assert opt.round_completed
+        schedule.step()
+    assert (opt.round, opt.steps, opt.gradient_evaluations) == (3, 6, 6)
+    assert opt._inner.param_groups[0]["lr"] == pytest.approx(0.1 * runner.log_decay(0.1, 0.01, 5)(3))
+    assert opt.local_traffic() == [(0, 0, 0, 0)] and opt.stats()["communication_seconds"] == 0.0
+    assert len(opt.gather(opt.flat)) == 1 and opt.flat.shape == (4,)
+    state, weights = copy.deepcopy(opt.state_dict()), model.state_dict()  # as a checkpoint file holds them
+    other_model, other, other_schedule = make()
+    other_model.load_state_dict(weights)
+    other.load_state_dict(state)
+    other_schedule.load_state_dict(schedule.state_dict())
+    for o, m in ((opt, model), (other, other_model)):
+        o.step(lambda: closure(m, o))
+    assert other.steps == opt.steps == 7 and torch.equal(other.flat, opt.flat)
+    with pytest.raises(ValueError, match="lr must be a positive number, got 0"):
+        runner.CentralizedOptimizer(model.parameters(), lr=0)
+
+
+def test_a_task_without_a_team_refuses_the_simulated_backend_by_name():
+    class Alone(runner.Task):
+        name = "alone"
+        metrics = ("loss",)
+
+    args = runner.build_parser(Alone()).parse_args(["--backend", "sim", "--robots", "2"])
+    with pytest.raises(UsageError, match="the alone task has no simulated-network version"):
+        runner.check_flags(Alone(), args)

@@ -11,6 +11,7 @@ from cocol_dist.envs.predator_prey import PredatorPrey
 from cocol_dist.network import HEADER_BYTES
 from cocol_dist.optimizer import default_network
 from cocol_dist.rl import ppo
+from cocol_dist.errors import UsageError
 from cocol_dist.runner import run
 from cocol_dist.tasks.marl import MARLTask, SharedWorld, rounds_per_iteration, watch
 from harness import run_group
@@ -87,25 +88,38 @@ def _robot(rank, n, argv):
     return run(MARLTask(), argv)
 
 
-def test_three_predators_learn_with_cocol(tmp_path):
-    """A short run (seeded, so deterministic) whose reward ends above the random policy's."""
-    out = tmp_path / "run"
-    argv = ["--algorithm", "cocol", "--iterations", "50", "--lr", "1e-3", "--envs", "14", "--out", str(out),
+def _cocol_over_gloo(out, iterations, timeout):
+    """Three predators with CoCoL over gloo, 14 batched worlds; the log rows, after checking their counts and
+    the learning traffic (one round per rollout: each robot sends θ̂ and y, actor + critic, to 2 neighbours)."""
+    argv = ["--algorithm", "cocol", "--iterations", str(iterations), "--lr", "1e-3", "--envs", "14", "--out", str(out),
             "--no-progress"]
-    run_group(_robot, 3, argv, timeout=400, comm_timeout=60)
+    run_group(_robot, 3, argv, timeout=timeout, comm_timeout=60)
     rows = [json.loads(line) for line in open(out / "log.jsonl")]
-    assert len(rows) == 51 and rows[-1]["env_steps"] == 51 * 14 * 50
-    rewards = [r["reward_mean"] for r in rows]
-    assert np.mean(rewards[-10:]) > np.mean(rewards[:10]) + 3.0, rewards
-    # learning traffic: one round per rollout, each robot sends θ̂ and y (actor + critic) to 2 neighbours
+    assert len(rows) == iterations + 1 and rows[-1]["env_steps"] == (iterations + 1) * 14 * 50
     d = 9477 + 9217
-    assert rows[-1]["bytes"] == 50 * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
+    assert rows[-1]["bytes"] == iterations * 3 * 2 * (2 * d * 4 + HEADER_BYTES)
+    return rows
+
+
+def test_three_predators_run_cocol_log_its_traffic_and_the_run_can_be_watched(tmp_path):
+    """A short run: the log's counts and bytes, the config, and --watch rendering its policies."""
+    out = tmp_path / "run"
+    rows = _cocol_over_gloo(out, iterations=3, timeout=240)
     assert rows[-1]["environment_bytes"] > 0 and rows[-1]["paper_timesteps"] == 4 * rows[-1]["env_steps"]
     config = json.load(open(out / "config.json"))
     assert config["optimizer"]["local_steps"] == 5 and config["data"]["rounds_per_iteration"] == 1
-    video = watch(str(out), str(tmp_path / "episode.gif"), episode_steps=5, envs=14, world=3)
-    assert os.path.getsize(video) > 0
     assert config["envs"] == 14 and config["data"]["envs"] == 14
+    video = run(MARLTask(), ["--watch", str(out), "--video", str(tmp_path / "episode.gif"), "--episode-steps", "5",
+                             "--envs", "14"])
+    assert video == str(tmp_path / "episode.gif") and os.path.getsize(video) > 0
+    assert os.path.getsize(watch(str(out), str(tmp_path / "world3.gif"), episode_steps=5, envs=14, world=3)) > 0
+
+
+@pytest.mark.slow
+def test_three_predators_learn_with_cocol(tmp_path):
+    """A longer run (seeded, so deterministic) whose reward ends above the random policy's (minutes)."""
+    rewards = [r["reward_mean"] for r in _cocol_over_gloo(tmp_path / "run", iterations=50, timeout=400)]
+    assert np.mean(rewards[-10:]) > np.mean(rewards[:10]) + 3.0, rewards
 
 
 def test_the_simulated_team_repeats_the_gloo_run(tmp_path):
@@ -145,7 +159,7 @@ def test_centralized_and_dsgt_count_rounds_per_rollout(tmp_path):
     (["--iterations", "0"], "--iterations, --episodes, --episode-steps, --epochs and --log-every must be >= 1"),
 ])
 def test_flags_the_example_refuses(argv, message):
-    with pytest.raises(SystemExit, match=message):
+    with pytest.raises(UsageError, match=message):
         run(MARLTask(), argv + ["--no-progress"])
 
 
@@ -174,9 +188,9 @@ def test_a_resumed_simulated_team_repeats_the_uninterrupted_one(tmp_path):
 
 def test_a_team_of_other_than_three_predators_is_refused():
     errors = run_group(_robot, 2, ["--iterations", "1", "--no-progress"], timeout=60, expect_failure=True)
-    assert all(name == "SystemExit" and "predator-prey has 3 predators" in msg for name, msg in errors.values())
+    assert all(name == "UsageError" and "predator-prey has 3 predators" in msg for name, msg in errors.values())
 
 
 def test_watching_a_run_without_models_names_the_directory(tmp_path):
-    with pytest.raises(SystemExit, match="models holds no robot<i>.pt"):
+    with pytest.raises(UsageError, match="models holds no robot<i>.pt"):
         run(MARLTask(), ["--watch", str(tmp_path), "--video", str(tmp_path / "x.gif")])
