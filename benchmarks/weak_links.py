@@ -359,44 +359,6 @@ def _used(args) -> dict:
     return {"rounds": args.rounds, "eval_every": args.eval_every, "target": args.target, "time_limit": args.time_limit}
 
 
-def _used(args) -> dict:
-    """The veth settings the stored runs were made with (the page describes those, not this call's flags)."""
-    for rate in args.rates:
-        for setting in args.settings:
-            for seed in args.seeds:
-                done = os.path.join(veth_dir(seed, rate, setting), "done")
-                if os.path.exists(done):
-                    return json.load(open(done, encoding="utf-8"))["settings"]
-    return {"rounds": args.rounds, "eval_every": args.eval_every, "target": args.target, "time_limit": args.time_limit}
-
-
-EARLIER = os.path.join(RESULTS, "earlier-pass-with-consensus-gather")
-
-
-def _interval_rates(rows: List[dict]) -> List[float]:
-    """Seconds per round between consecutive evaluations."""
-    return [(b["training_time"] - a["training_time"]) / (b["round"] - a["round"]) for a, b in zip(rows, rows[1:])
-            if b["round"] > a["round"]]
-
-
-def _earlier_pass_text(args) -> str:
-    """What the gathers cost, from the first pass's logs (kept) beside this pass's runs."""
-    parts = []
-    for rate in args.rates:
-        for setting in args.settings:
-            before = read_rows(os.path.join(EARLIER, rate, f"{setting.replace(':', '-')}-s0"))
-            after = read_rows(veth_dir(args.seeds[0], rate, setting))
-            if len(before) > 2 and len(after) > 2:
-                b, a = _interval_rates(before), _interval_rates(after)
-                parts.append(f"{rate} {setting}: {min(b):.2f}–{max(b):.2f} s per round with the gathers, "
-                             f"{min(a):.2f}–{max(a):.2f} s without")
-    if not parts:
-        return ""
-    return ("Seed 0 of a first pass with the gathers (logs in "
-            "`docs/results/weak_links/earlier-pass-with-consensus-gather/`), between evaluations: "
-            + "; ".join(parts[:4]) + ".")
-
-
 def veth_section(args) -> List[str]:
     used = _used(args)
     lines = ["## Measured: 4 robots, two hosts, a shaped link", "",
