@@ -48,6 +48,10 @@ THRESHOLDS = (0.90, 0.93)
 SETTINGS = ("cocol:none", "cocol:sign", "cocol:qsgd:4", "dinno:none", "dinno:qsgd:8", "dinno:sign")
 # Ethernet + IPv4 + TCP (timestamps) headers per full 1448-byte segment: what tbf counts beyond our bytes
 TCP_FRAMING = 66 / 1448
+# the opposite direction's ACKs share each direction of the link: one 66-byte ACK per two full segments
+# (delayed ACKs); the exchanges are symmetric, so they cost each direction this share of its own bytes
+TCP_ACKS = 66 / (2 * 1448)
+LINK_OVERHEAD = TCP_FRAMING + TCP_ACKS
 HOST_OF = (0, 0, 1, 1)  # ranks 0,1 on host A, 2,3 on host B
 TC_LATENCY = "2s"       # tbf queue length in time: large, so the shaper delays packets instead of dropping them
 
@@ -197,7 +201,8 @@ def validate_phase(args) -> None:
             for kind, compute_time in (("gloo compute", compute), ("own compute", None)):
                 out = os.path.join(RESULTS, "validate", rate, f"{setting.replace(':', '-')}-{kind.split()[0]}")
                 settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds, "kind": kind,
-                            "compute_time": None if compute_time is None else round(compute_time, 6)}
+                            "compute_time": None if compute_time is None else round(compute_time, 6),
+                            "overhead": round(LINK_OVERHEAD, 4)}
                 if finished(out, settings):
                     continue
                 with tempfile.TemporaryDirectory() as tmp:
@@ -206,7 +211,7 @@ def validate_phase(args) -> None:
                            *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
                                        args.data_dir),
                            "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
-                           "--link-overhead", f"{TCP_FRAMING:.4f}"]
+                           "--link-overhead", f"{LINK_OVERHEAD:.4f}"]
                     if compute_time is not None:
                         cmd += ["--compute-time", f"{compute_time:.6f}"]
                     print(f"== validate {rate} {setting} ({kind})", flush=True)
@@ -416,8 +421,11 @@ def validate_section(args) -> List[str]:
              "The simulated network with the same 4 robots and seed, priced with a link file "
              "(`benchmarks/weak_links.py: veth_link_file`) that puts the two crossing edges of each direction "
              "on one shared transmitter at the shaped rate, intra-host edges unlimited, and "
-             f"`--link-overhead {TCP_FRAMING:.4f}` (66 bytes of Ethernet/IP/TCP headers per 1448-byte segment, "
-             "which tbf counts). *gloo compute*: `--compute-time` set to the measured run's compute per round "
+             f"`--link-overhead {LINK_OVERHEAD:.4f}`: {TCP_FRAMING:.4f} for the 66 bytes of Ethernet/IP/TCP "
+             "headers per 1448-byte segment, which tbf counts, and "
+             f"{TCP_ACKS:.4f} for the ACKs of the opposite direction's data (one 66-byte ACK per two segments; "
+             "the exchanges are symmetric). *gloo compute*: `--compute-time` set to the measured run's compute "
+             "per round "
              "(validates the link model alone); *own compute*: the simulated team's own measured compute "
              f"(one process, {os.cpu_count()} cores, no contention between robots). {args.validate_rounds} "
              "rounds each.", "",
