@@ -14,9 +14,11 @@ docs/results/weak_links/, so the page can be rebuilt from a clean checkout):
   cross the link. Both ends of the veth are rate-limited with tc's token bucket (`tbf`); delay and loss
   would need `netem`, which is used only where the kernel has it (detected; the page says which runs had
   it). Each run stops at --target mean accuracy, at --rounds, or at --time-limit seconds.
-- **validate**: the simulated network with the same 4 robots, the same link (a link file that puts the
-  crossing edges of each direction on one shared channel at the shaped rate; edges inside a host are
-  unlimited) for --validate-rounds rounds: simulated vs measured time per round.
+- **validate**: paired short runs (--validate-rounds rounds, evaluated at the start and the end only) of
+  the same 4 robots over the unshaped veth and over each shaped rate; then the simulated network with
+  the unshaped round as --compute-time and a link file of the veth (the crossing edges of each direction
+  share one transmitter at the shaped rate; edges inside a host are unlimited): simulated vs measured
+  seconds per round.
 - **teams**: Table I-sized teams (N robots, the scaling benchmark's random graph and two-classes split)
   on the simulated network, each run priced on every --team-rates link at once, to --target.
 """
@@ -190,36 +192,73 @@ def per_round(rows: List[dict], key: str) -> Optional[float]:
     return last[key] / last["round"] if last and last.get("round") and key in last else None
 
 
+UNSHAPED = "unshaped"  # the veth without tbf: the robots' round apart from the radio
+
+
+def validation_dir(kind: str, link: str, setting: str) -> str:
+    return os.path.join(RESULTS, "validate", kind, link, setting.replace(":", "-"))
+
+
 def validate_phase(args) -> None:
-    """For each finished veth run of seed 0: the same team in the simulated network with the veth's link."""
-    for rate in args.rates:
-        for setting in args.settings:
-            measured = read_rows(veth_dir(args.seeds[0], rate, setting))
-            compute = per_round(measured, "compute_seconds")
-            if compute is None:
+    """Paired short runs: each setting over the unshaped veth (the robots' own round: compute, encoding,
+    process scheduling, gloo's rendezvous) and over every shaped rate, evaluated only at the start and the
+    end; then the simulated network with that unshaped round as --compute-time and the veth's link file.
+    The model is right if adding the priced transfer to the unshaped round gives the shaped round."""
+    port = 29700
+    for setting in args.settings:
+        for link in [UNSHAPED] + list(args.rates):
+            out = validation_dir("gloo", link, setting)
+            settings = {"link": link, "setting": setting, "rounds": args.validate_rounds, "fresh_hosts": True}
+            if finished(out, settings):
                 continue
-            for kind, compute_time in (("gloo compute", compute), ("own compute", None)):
-                out = os.path.join(RESULTS, "validate", rate, f"{setting.replace(':', '-')}-{kind.split()[0]}")
-                settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds, "kind": kind,
-                            "compute_time": None if compute_time is None else round(compute_time, 6),
-                            "overhead": round(LINK_OVERHEAD, 4)}
-                if finished(out, settings):
-                    continue
+            port += 1
+            try:
+                ctx = wire_bytes.two_hosts("cocolwv")
+                a, b = ctx.__enter__()
+            except wire_bytes.NetnsUnavailable as e:
+                print(f"weak_links: skipping the validation: cannot emulate two hosts: {e}", file=sys.stderr)
+                return
+            try:
+                if link != UNSHAPED:
+                    for h in (a, b):
+                        shape(h, link)
                 with tempfile.TemporaryDirectory() as tmp:
                     run = os.path.join(tmp, "run")
-                    cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", "4", "--threads", "1",
-                           *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
-                                       args.data_dir),
-                           "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
-                           "--link-overhead", f"{LINK_OVERHEAD:.4f}"]
-                    if compute_time is not None:
-                        cmd += ["--compute-time", f"{compute_time:.6f}"]
-                    print(f"== validate {rate} {setting} ({kind})", flush=True)
+                    margs = mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
+                                       args.data_dir)
+                    print(f"== validate: gloo over {link}, {setting}", flush=True)
                     started = time.perf_counter()
-                    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
-                                   env=dict(os.environ, OMP_NUM_THREADS="1"))
-                    _keep(run, out, {"rate": rate, "setting": setting, "kind": kind, "command": _shown(cmd)})
+                    results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
+                                                  timeout=args.time_limit, cli=True)
+                    bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
+                    if bad:
+                        raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
+                    _keep(run, out, {"link": link, "setting": setting})
                 mark_done(out, settings, time.perf_counter() - started)
+            finally:
+                ctx.__exit__(None, None, None)
+        base = per_round(read_rows(validation_dir("gloo", UNSHAPED, setting)), "training_time")
+        if base is None:
+            continue
+        for rate in args.rates:
+            out = validation_dir("sim", rate, setting)
+            settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds,
+                        "compute_time": round(base, 6), "overhead": round(LINK_OVERHEAD, 4)}
+            if finished(out, settings):
+                continue
+            with tempfile.TemporaryDirectory() as tmp:
+                run = os.path.join(tmp, "run")
+                cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", "4", "--threads", "1",
+                       *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
+                                   args.data_dir),
+                       "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
+                       "--link-overhead", f"{LINK_OVERHEAD:.4f}", "--compute-time", f"{base:.6f}"]
+                print(f"== validate: simulated {rate}, {setting}", flush=True)
+                started = time.perf_counter()
+                subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
+                               env=dict(os.environ, OMP_NUM_THREADS="1"))
+                _keep(run, out, {"rate": rate, "setting": setting, "command": _shown(cmd)})
+            mark_done(out, settings, time.perf_counter() - started)
 
 
 def teams_phase(args) -> None:
@@ -418,38 +457,35 @@ def _netem_text(args) -> str:
 
 def validate_section(args) -> List[str]:
     lines = ["## The link model against the shaped link", "",
-             "The simulated network with the same 4 robots and seed, priced with a link file "
-             "(`benchmarks/weak_links.py: veth_link_file`) that puts the two crossing edges of each direction "
-             "on one shared transmitter at the shaped rate, intra-host edges unlimited, and "
-             f"`--link-overhead {LINK_OVERHEAD:.4f}`: {TCP_FRAMING:.4f} for the 66 bytes of Ethernet/IP/TCP "
-             "headers per 1448-byte segment, which tbf counts, and "
+             "Paired short runs of the same 4 robots (seed 0, "
+             f"{args.validate_rounds} rounds, evaluated only at the start and the end), one after another on "
+             "two fresh emulated hosts each: over the **unshaped** veth (the robots' own round: compute, "
+             "encoding, gloo's rendezvous, process scheduling of 4 robots on this machine's cores) and over "
+             "each shaped rate. The simulated network then prices the same run with `--compute-time` = the "
+             "unshaped round and a link file of the veth (`benchmarks/weak_links.py: veth_link_file`: the two "
+             "crossing edges of each direction share one transmitter at the shaped rate, edges inside a host "
+             f"are unlimited), `--link-overhead {LINK_OVERHEAD:.4f}`: {TCP_FRAMING:.4f} for the 66 bytes of "
+             "Ethernet/IP/TCP headers per 1448-byte segment, which tbf counts, and "
              f"{TCP_ACKS:.4f} for the ACKs of the opposite direction's data (one 66-byte ACK per two segments; "
-             "the exchanges are symmetric). *gloo compute*: `--compute-time` set to the measured run's compute "
-             "per round "
-             "(validates the link model alone); *own compute*: the simulated team's own measured compute "
-             f"(one process, {os.cpu_count()} cores, no contention between robots). {args.validate_rounds} "
-             "rounds each.", "",
-             "| link | setting | measured s/round | simulated (gloo compute) | error | simulated (own compute) "
-             "| error |",
-             "|---|---|---:|---:|---:|---:|---:|"]
-    worst = 0.0
-    for rate in args.rates:
-        for setting in args.settings:
-            measured = per_round(read_rows(veth_dir(args.seeds[0], rate, setting)), "training_time")
-            sims = {}
-            for kind in ("gloo", "own"):
-                rows = read_rows(os.path.join(RESULTS, "validate", rate, f"{setting.replace(':', '-')}-{kind}"))
-                sims[kind] = per_round(rows, "simulated_time")
-            if measured is None or sims["gloo"] is None:
+             "the exchanges are symmetric). Seconds per round = training_time (or simulated_time) / rounds.", "",
+             "| setting | unshaped s/round | link | measured s/round | simulated s/round | error |",
+             "|---|---:|---|---:|---:|---:|"]
+    errors = []
+    for setting in args.settings:
+        base = per_round(read_rows(validation_dir("gloo", UNSHAPED, setting)), "training_time")
+        for rate in args.rates:
+            measured = per_round(read_rows(validation_dir("gloo", rate, setting)), "training_time")
+            simulated = per_round(read_rows(validation_dir("sim", rate, setting)), "simulated_time")
+            if base is None or measured is None or simulated is None:
                 continue
-            err = {k: (v / measured - 1) if v is not None else None for k, v in sims.items()}
-            worst = max(worst, abs(err["gloo"] or 0.0))
-            cell = {k: ("–" if v is None else f"{v:.3f}") for k, v in sims.items()}
-            ecell = {k: ("–" if v is None else f"{v:+.0%}") for k, v in err.items()}
-            lines.append(f"| {rate} | {setting} | {measured:.3f} | {cell['gloo']} | {ecell['gloo']} | {cell['own']} | "
-                         f"{ecell['own']} |")
-    if worst:
-        lines += ["", f"Largest error with the measured compute: {worst:.0%} (target: within 15 %)."]
+            errors.append((abs(simulated / measured - 1), rate, setting))
+            lines.append(f"| {setting} | {base:.3f} | {rate} | {measured:.3f} | {simulated:.3f} | "
+                         f"{simulated / measured - 1:+.0%} |")
+    if errors:
+        within = sum(e <= 0.15 for e, _, _ in errors)
+        worst = max(errors)
+        lines += ["", f"{within} of {len(errors)} within 15 % (the target); largest error {worst[0]:.0%} "
+                      f"({worst[2]} at {worst[1]})."]
     return lines + [""]
 
 
@@ -524,7 +560,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--eval-every", type=int, default=10)
     ap.add_argument("--target", type=float, default=0.93, help="runs stop at this mean accuracy")
     ap.add_argument("--time-limit", type=float, default=420.0, help="veth runs: seconds before a run is stopped")
-    ap.add_argument("--validate-rounds", type=int, default=20)
+    ap.add_argument("--validate-rounds", type=int, default=30)
     ap.add_argument("--teams", nargs="+", type=int, default=[10, 20, 50, 100])
     ap.add_argument("--team-settings", nargs="+", default=["cocol:none", "cocol:sign", "dinno:none", "dinno:qsgd:8"])
     ap.add_argument("--team-rates", nargs="+", default=["1mbit", "10mbit"])
