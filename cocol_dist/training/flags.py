@@ -215,8 +215,9 @@ LINK_GROUP: Tuple[Tuple[str, Dict[str, Any]], ...] = (
                        help="per-edge rates, delays and shared transmitters (format: docs/links.md); the flags "
                             "above override its defaults")),
     ("compute_time", dict(type=float, default=None, metavar="SECONDS",
-                          help="seconds of local work per robot and round on the robots' own hardware (default: "
-                               "measured here, the team's local-step time divided by the robots)")),
+                          help="a robot's seconds per round apart from the radio (local steps, encoding, per-"
+                               "message software costs), e.g. its round time over a fast link (default: measured "
+                               "here, the team's local-step time divided by the robots)")),
 )
 
 
