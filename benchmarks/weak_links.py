@@ -332,6 +332,11 @@ def page(args, argv: Sequence[str]) -> str:
              f"jobs), {time.strftime('%Y-%m-%d')}. Data: MNIST, offline 10k test set "
              f"(`{os.path.relpath(args.data_dir, ROOT)}`), two-classes split. Raw logs: "
              f"`docs/results/weak_links/`.", ""]
+    if os.path.exists(os.path.join(RESULTS, "accuracy_vs_time.png")):
+        lines += ["![Mean accuracy against training time over each link, one line per algorithm and compressor "
+                  "(seed 0)](weak_links/accuracy_vs_time.png)", "",
+                  "Mean accuracy of the 4 robots against training time over each shaped link (seed 0; the "
+                  "tables give all seeds). Grey lines: 90 % and 93 %.", ""]
     lines += pick_section(args) + veth_section(args) + validate_section(args) + teams_section(args)
     return "\n".join(lines) + "\n"
 
