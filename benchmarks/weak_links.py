@@ -534,16 +534,16 @@ def plot(args) -> Optional[str]:
         return None
     fig, axes = plt.subplots(1, len(rates), figsize=(4.2 * len(rates), 3.4), squeeze=False, sharey=True)
     for ax, rate in zip(axes[0], rates):
-        for setting in args.settings:
-            runs = [r for r in _veth_runs(args, rate, setting) if r]
-            if runs:
-                rows = runs[0]
-                ax.plot([r["training_time"] / 60 for r in rows], [r["accuracy_mean"] for r in rows],
-                        label=setting.replace(":", " ", 1), marker=".")
+        first_runs = {s: runs[0] for s in args.settings if (runs := [r for r in _veth_runs(args, rate, s) if r])}
+        longest = max(r[-1]["training_time"] for r in first_runs.values())
+        scale, unit = (60.0, "min") if longest > 180 else (1.0, "s")
+        for setting, rows in first_runs.items():
+            ax.plot([r["training_time"] / scale for r in rows], [r["accuracy_mean"] for r in rows],
+                    label=setting.replace(":", " ", 1), marker=".")
         for t in THRESHOLDS:
             ax.axhline(t, color="grey", lw=0.5, ls=":")
         ax.set_title(f"link {rate}")
-        ax.set_xlabel("training time (min)")
+        ax.set_xlabel(f"training time ({unit})")
         ax.set_ylim(0.5, 1.0)
     axes[0][0].set_ylabel("mean accuracy")
     axes[0][-1].legend(fontsize=7, loc="lower right")
