@@ -238,27 +238,32 @@ def validate_phase(args) -> None:
             finally:
                 ctx.__exit__(None, None, None)
         base = per_round(read_rows(validation_dir("gloo", UNSHAPED, setting)), "training_time")
-        if base is None:
-            continue
         for rate in args.rates:
-            out = validation_dir("sim", rate, setting)
-            settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds,
-                        "compute_time": round(base, 6), "overhead": round(LINK_OVERHEAD, 4)}
-            if finished(out, settings):
-                continue
-            with tempfile.TemporaryDirectory() as tmp:
-                run = os.path.join(tmp, "run")
-                cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", "4", "--threads", "1",
-                       *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
-                                   args.data_dir),
-                       "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
-                       "--link-overhead", f"{LINK_OVERHEAD:.4f}", "--compute-time", f"{base:.6f}"]
-                print(f"== validate: simulated {rate}, {setting}", flush=True)
-                started = time.perf_counter()
-                subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
-                               env=dict(os.environ, OMP_NUM_THREADS="1"))
-                _keep(run, out, {"rate": rate, "setting": setting, "command": _shown(cmd)})
-            mark_done(out, settings, time.perf_counter() - started)
+            own = per_round(read_rows(validation_dir("gloo", rate, setting)), "compute_seconds")
+            for kind, compute in (("sim", base), ("sim-own-compute", own)):
+                if compute is not None:
+                    validation_sim(args, setting, rate, kind, compute)
+
+
+def validation_sim(args, setting: str, rate: str, kind: str, compute: float) -> None:
+    """The simulated network priced on the veth's link, with `compute` seconds per robot and round."""
+    out = validation_dir(kind, rate, setting)
+    settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds,
+                "compute_time": round(compute, 6), "overhead": round(LINK_OVERHEAD, 4)}
+    if finished(out, settings):
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        run = os.path.join(tmp, "run")
+        cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", "4", "--threads", "1",
+               *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run, args.data_dir),
+               "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
+               "--link-overhead", f"{LINK_OVERHEAD:.4f}", "--compute-time", f"{compute:.6f}"]
+        print(f"== validate: simulated {rate}, {setting} ({kind})", flush=True)
+        started = time.perf_counter()
+        subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+        _keep(run, out, {"rate": rate, "setting": setting, "command": _shown(cmd)})
+    mark_done(out, settings, time.perf_counter() - started)
 
 
 def teams_phase(args) -> None:
@@ -472,25 +477,34 @@ def validate_section(args) -> List[str]:
              f"are unlimited), `--link-overhead {LINK_OVERHEAD:.4f}`: {TCP_FRAMING:.4f} for the 66 bytes of "
              "Ethernet/IP/TCP headers per 1448-byte segment, which tbf counts, and "
              f"{TCP_ACKS:.4f} for the ACKs of the opposite direction's data (one 66-byte ACK per two segments; "
-             "the exchanges are symmetric). Seconds per round = training_time (or simulated_time) / rounds.", "",
-             "| setting | unshaped s/round | link | measured s/round | simulated s/round | error |",
-             "|---|---:|---|---:|---:|---:|"]
-    errors = []
+             "the exchanges are symmetric). A second pricing uses the shaped run's own compute per round "
+             "(`compute_seconds`: local steps only; while a robot waits on a slow link the others have the "
+             "cores, so this is its uncontended compute). Seconds per round = training_time (or simulated_time) "
+             "/ rounds.", "",
+             "| setting | unshaped s/round | link | measured s/round | simulated (unshaped round) | error | "
+             "simulated (shaped run's compute) | error |",
+             "|---|---:|---|---:|---:|---:|---:|---:|"]
+    errors: List[tuple] = []
+    own_errors: List[tuple] = []
     for setting in args.settings:
         base = per_round(read_rows(validation_dir("gloo", UNSHAPED, setting)), "training_time")
         for rate in args.rates:
             measured = per_round(read_rows(validation_dir("gloo", rate, setting)), "training_time")
             simulated = per_round(read_rows(validation_dir("sim", rate, setting)), "simulated_time")
+            own = per_round(read_rows(validation_dir("sim-own-compute", rate, setting)), "simulated_time")
             if base is None or measured is None or simulated is None:
                 continue
             errors.append((abs(simulated / measured - 1), rate, setting))
+            if own is not None:
+                own_errors.append((abs(own / measured - 1), rate, setting))
+            own_cells = "– | –" if own is None else f"{own:.3f} | {own / measured - 1:+.0%}"
             lines.append(f"| {setting} | {base:.3f} | {rate} | {measured:.3f} | {simulated:.3f} | "
-                         f"{simulated / measured - 1:+.0%} |")
-    if errors:
-        within = sum(e <= 0.15 for e, _, _ in errors)
-        worst = max(errors)
-        lines += ["", f"{within} of {len(errors)} within 15 % (the target); largest error {worst[0]:.0%} "
-                      f"({worst[2]} at {worst[1]})."]
+                         f"{simulated / measured - 1:+.0%} | {own_cells} |")
+    for name, errs in (("unshaped round", errors), ("shaped run's compute", own_errors)):
+        if errs:
+            worst = max(errs)
+            lines += ["", f"Priced with the {name}: {sum(e <= 0.15 for e, _, _ in errs)} of {len(errs)} within "
+                          f"15 % (the target); largest error {worst[0]:.0%} ({worst[2]} at {worst[1]})."]
     return lines + [""]
 
 
