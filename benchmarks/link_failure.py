@@ -6,14 +6,13 @@
 10 robots on the random geometric graph with λ₂ = 1 ± 0.01, "two-classes" split, paper-codebase
 hyperparameters, simulated network (same algorithms and byte accounting as gloo). The surviving graph
 of each round is drawn from (seed, round) on every robot; Metropolis weights are recomputed on it.
-Writes docs/results/link_failure.md.
+Writes docs/results/link_failure.md; re-running skips finished runs (a `done` file with the same settings).
 """
 from __future__ import annotations
 
 import argparse
 import os
 import platform
-import subprocess
 import sys
 import time
 
@@ -22,6 +21,12 @@ import psutil
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from cocol_dist import report  # noqa: E402
+from jobs import run_job  # noqa: E402
+
+
+def settings(args) -> dict:
+    """What a run depends on beyond its directory's name (algorithm and p)."""
+    return {"robots": args.robots, "rounds": args.rounds, "seed": args.seed}
 
 
 def main():
@@ -40,14 +45,11 @@ def main():
         for p in args.p:
             out = os.path.join(args.runs, f"{alg}-p{p:g}")
             paths[(alg, p)] = out
-            if os.path.exists(os.path.join(out, "log.jsonl")):
-                subprocess.run(["rm", "-rf", out], check=True)
             cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", str(args.robots),
                    "--algorithm", alg, "--topology", "random", "--split", "two-classes", "--rounds", str(args.rounds),
                    "--eval-every", "20", "--seed", str(args.seed), "--link-failure", str(p), "--no-progress",
                    "--label", f"{alg} p={p:g}", "--out", out]
-            print("==", " ".join(cmd[1:]), flush=True)
-            subprocess.run(cmd, cwd=ROOT, env=env, check=True)
+            run_job(cmd, out, settings(args), ROOT, env, log=False)  # skipped if it finished with these settings
     figures = os.path.join(args.out, "link_failure")
     os.makedirs(figures, exist_ok=True)
     for alg in args.algorithms:

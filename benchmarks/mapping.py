@@ -34,6 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+from jobs import cpu_seconds, finished, mark_done, wall_seconds  # noqa: E402
 
 DATA = os.path.join("..", "shared", "data", "floorplans", "cubicasa-32")  # relative to the checkout
 PATHS = {"low": "tight_paths", "high": "minimal_overlap"}
@@ -87,16 +88,11 @@ def run_dir(args, scenario, label, seed):
     return os.path.join(args.runs, f"{scenario}-{SLUG[label]}-s{seed}")
 
 
-def finished(path, args) -> bool:
-    done = os.path.join(path, "done")
-    return os.path.exists(done) and json.load(open(done))["settings"] == settings(args)
-
-
 def run_one(job, args, env):
     """Run (or continue from its checkpoint) one run unless it finished with these settings."""
     scenario, label, seed = job
     out = run_dir(args, scenario, label, seed)
-    if finished(out, args):
+    if finished(out, settings(args)):
         return
     config = os.path.join(out, "config.json")
     if os.path.exists(config) and json.load(open(config)).get("rounds") != args.rounds:
@@ -113,9 +109,7 @@ def run_one(job, args, env):
         process.returncode = os.waitstatus_to_exitcode(status)
     if process.returncode:
         raise subprocess.CalledProcessError(process.returncode, cmd)
-    with open(os.path.join(out, "done"), "w") as f:
-        json.dump({"seconds": before + time.perf_counter() - t0, "cpu_seconds": usage.ru_utime + usage.ru_stime,
-                   "settings": settings(args)}, f)
+    mark_done(out, settings(args), before + time.perf_counter() - t0, cpu_seconds=usage.ru_utime + usage.ru_stime)
 
 
 def _seconds_so_far(out) -> float:
@@ -125,14 +119,6 @@ def _seconds_so_far(out) -> float:
         return 0.0
     rows = [json.loads(line) for line in open(log) if line.strip().endswith("}")]
     return float(rows[-1]["wall_time"]) if rows else 0.0
-
-
-def wall_seconds(path) -> float:
-    return json.load(open(os.path.join(path, "done")))["seconds"]
-
-
-def cpu_seconds(path) -> float:
-    return json.load(open(os.path.join(path, "done"))).get("cpu_seconds", float("nan"))
 
 
 # ------------------------------------------------------------------------------------------ speed probe
@@ -465,7 +451,7 @@ def write_markdown(args):
         for label in RUNS:
             for seed in args.seeds:
                 path = run_dir(args, scenario, label, seed)
-                if finished(path, args):
+                if finished(path, settings(args)):
                     done[(scenario, label, seed)] = report.load_run(path)
                     wall[(scenario, label, seed)] = wall_seconds(path)
                     cpu[(scenario, label, seed)] = cpu_seconds(path)

@@ -28,7 +28,7 @@ import psutil
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from cocol_dist import report  # noqa: E402
-from jobs import finished as _finished, run_job, wall_seconds  # noqa: E402
+from jobs import finished, run_job, wall_seconds  # noqa: E402
 
 ALGORITHMS = ["cocol", "dinno", "kgt", "dsgt", "centralized"]
 PAPER_ITERATIONS = 3572  # 10M of the paper's timesteps at 2800 per iteration
@@ -62,10 +62,6 @@ def run_dir(args, alg, seed):
     return os.path.join(args.runs, f"{alg}-seed{seed}")
 
 
-def finished(path, args) -> bool:
-    return _finished(path, settings(args))
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--algorithms", nargs="+", default=ALGORITHMS)
@@ -87,7 +83,7 @@ def main():
         env = dict(os.environ, OMP_NUM_THREADS="1")
         # seeds outermost: a partial benchmark still covers every algorithm
         todo = [(alg, seed) for seed in args.seeds for alg in args.algorithms
-                if not finished(run_dir(args, alg, seed), args)]
+                if not finished(run_dir(args, alg, seed), settings(args))]
         if args.jobs <= 1:
             for alg, seed in todo:
                 out = run_dir(args, alg, seed)
@@ -152,7 +148,7 @@ def write_markdown(args):
     for alg in args.algorithms:
         for seed in args.seeds:
             path = run_dir(args, alg, seed)
-            if finished(path, args):
+            if finished(path, settings(args)):
                 runs.append(load(path))
                 wall.setdefault(alg, []).append(wall_seconds(path))
     if not runs:

@@ -18,8 +18,6 @@ import argparse
 import json
 import os
 import platform
-import shlex
-import subprocess
 import sys
 import time
 
@@ -28,6 +26,7 @@ import psutil
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from cocol_dist import report  # noqa: E402
+from jobs import finished, read_done, run_job, wall_seconds  # noqa: E402
 
 ALGORITHMS = ["cocol", "dinno", "kgt", "dsgt"]
 # Table I of the paper: GB to 95 % accuracy (full 60k MNIST, 16-bit quantized messages)
@@ -81,17 +80,9 @@ def main():
     jobs += [(alg, n, "gloo") for n in args.robots if n <= args.gloo_up_to for alg in args.algorithms]
     for alg, n, backend in jobs:
         out = os.path.join(args.runs, f"{backend}-n{n}-{alg}")
-        if os.path.exists(os.path.join(out, "done")):
-            if read_done(out)["settings"] in (None, settings(args)):
-                continue  # finished with these settings
-        if os.path.exists(out):
-            subprocess.run(["rm", "-rf", out], check=True)
-        cmd = command(alg, n, backend, args, out)
-        print(f"== {shlex.join(cmd)}", flush=True)
-        t0 = time.perf_counter()
-        subprocess.run(cmd, cwd=ROOT, env=env, check=True)
-        with open(os.path.join(out, "done"), "w") as f:
-            json.dump({"seconds": time.perf_counter() - t0, "settings": settings(args)}, f)
+        if finished(out, settings(args), unrecorded=True):  # the early runs recorded no settings
+            continue
+        run_job(command(alg, n, backend, args, out), out, settings(args), ROOT, env, log=False)
         write_markdown(args)  # keep the page current as runs finish
     write_markdown(args)
 
@@ -101,12 +92,6 @@ def settings(args) -> dict:
     if args.compression != "none":
         out["compression"] = args.compression
     return out
-
-
-def read_done(path) -> dict:
-    done = json.loads(open(os.path.join(path, "done")).read())
-    # an early format held the wall seconds alone
-    return done if isinstance(done, dict) else {"seconds": float(done), "settings": None}
 
 
 def result(path, target):
@@ -121,11 +106,11 @@ def write_markdown(args):
         for n in args.robots:
             for alg in args.algorithms:
                 path = os.path.join(args.runs, f"{backend}-n{n}-{alg}")
-                if not os.path.exists(os.path.join(path, "done")):
+                if read_done(path) is None:
                     continue
                 run, hit = result(path, args.target)
                 graphs[n] = run.config["graph"]
-                wall[(backend, n, alg)] = read_done(path)["seconds"]
+                wall[(backend, n, alg)] = wall_seconds(path)
                 last = run.rows[-1]
                 paper = PAPER_GB.get(alg, {}).get(n)
                 hits[(backend, n, alg)] = hit
@@ -135,7 +120,7 @@ def write_markdown(args):
                     f"{last['accuracy_mean']:.4f} (round {last['round']}) | "
                     f"{'%.2f' % paper if paper is not None else '–'} | {wall[(backend, n, alg)]:.0f} |")
     missing = [f"{alg} at N = {n}" for n in args.robots for alg in args.algorithms
-               if not os.path.exists(os.path.join(args.runs, f"sim-n{n}-{alg}", "done"))]
+               if read_done(os.path.join(args.runs, f"sim-n{n}-{alg}")) is None]
     not_run = f"\n\nNot run (yet): {', '.join(missing)}." if missing else ""
     graph_lines = "\n".join(
         f"| {n} | {g['algebraic_connectivity']:.4f} | {len(g['edges'])} | {2 * len(g['edges']) / n:.1f} |"
