@@ -486,6 +486,7 @@ def validate_section(args) -> List[str]:
              "|---|---:|---|---:|---:|---:|---:|---:|"]
     errors: List[tuple] = []
     own_errors: List[tuple] = []
+    link_bound: List[tuple] = []  # rows where the link, not the robots, sets the pace
     for setting in args.settings:
         base = per_round(read_rows(validation_dir("gloo", UNSHAPED, setting)), "training_time")
         for rate in args.rates:
@@ -497,14 +498,24 @@ def validate_section(args) -> List[str]:
             errors.append((abs(simulated / measured - 1), rate, setting))
             if own is not None:
                 own_errors.append((abs(own / measured - 1), rate, setting))
+                compute = per_round(read_rows(validation_dir("gloo", rate, setting)), "compute_seconds") or 0.0
+                if own - compute >= own / 2:  # the priced transfer is at least half the round
+                    link_bound.append((abs(own / measured - 1), rate, setting))
             own_cells = "– | –" if own is None else f"{own:.3f} | {own / measured - 1:+.0%}"
             lines.append(f"| {setting} | {base:.3f} | {rate} | {measured:.3f} | {simulated:.3f} | "
                          f"{simulated / measured - 1:+.0%} | {own_cells} |")
-    for name, errs in (("unshaped round", errors), ("shaped run's compute", own_errors)):
+    for name, errs in (("the unshaped round", errors), ("the shaped run's compute", own_errors),
+                       ("the shaped run's compute, rows where the priced transfer is at least half the round",
+                        link_bound)):
         if errs:
             worst = max(errs)
-            lines += ["", f"Priced with the {name}: {sum(e <= 0.15 for e, _, _ in errs)} of {len(errs)} within "
+            lines += ["", f"Priced with {name}: {sum(e <= 0.15 for e, _, _ in errs)} of {len(errs)} within "
                           f"15 % (the target); largest error {worst[0]:.0%} ({worst[2]} at {worst[1]})."]
+    if errors:
+        lines += ["", "Where a round lasts a few tens of milliseconds, the measurement itself is set by the "
+                      "scheduling of 4 robot processes (and the other jobs) on this machine's "
+                      f"{os.cpu_count()} cores, not by the link: the unshaped rounds above are not always the "
+                      "fastest. A team of real robots, one computer each, has no such contention."]
     return lines + [""]
 
 
