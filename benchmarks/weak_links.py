@@ -330,10 +330,10 @@ def _fmt_time(seconds: Optional[float]) -> str:
     return f"{seconds / 60:.1f} min" if seconds >= 120 else f"{seconds:.0f} s"
 
 
-def page(args, argv: Sequence[str]) -> str:
-    cmd = "python benchmarks/weak_links.py" + (" " + shlex.join(argv) if argv else "")
-    lines = ["# Weak links: time to accuracy over a rate-limited link",
-             "", f"Produced by `sudo {cmd}` on {os.cpu_count()} CPU cores ({platform.machine()}, shared with other "
+def page(args, commands: Sequence[str]) -> str:
+    lines = ["# Weak links: time to accuracy over a rate-limited link", "", "Produced by"]
+    lines += [f"- `{c}`" for c in commands]
+    lines += ["", f"as root, on {os.cpu_count()} CPU cores ({platform.machine()}, shared with other "
              f"jobs), {time.strftime('%Y-%m-%d')}. Data: MNIST, offline 10k test set "
              f"(`{os.path.relpath(args.data_dir, ROOT)}`), two-classes split. Raw logs: "
              f"`docs/results/weak_links/`.", ""]
@@ -597,7 +597,9 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--team-rounds", type=int, default=1000)
     ap.add_argument("--data-dir", default=DATA)
     ap.add_argument("--report-only", action="store_true")
-    ap.add_argument("--produced-by", default=None, help="the command line to print on the page (default: this one)")
+    ap.add_argument("--produced-by", action="append", default=None, metavar="COMMAND",
+                    help="a command that produced the stored runs, to print on the page (repeat for several; "
+                         "default: this one)")
     args = ap.parse_args(argv)
     if not args.report_only:
         if "veth" in args.phase:
@@ -606,7 +608,8 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             validate_phase(args)
         if "teams" in args.phase:
             teams_phase(args)
-    shown = args.produced_by.split() if args.produced_by else list(sys.argv[1:] if argv is None else argv)
+    this = list(sys.argv[1:] if argv is None else argv)
+    shown = args.produced_by or ["python benchmarks/weak_links.py" + (" " + shlex.join(this) if this else "")]
     plot(args)
     text = page(args, shown)
     with open(PAGE, "w", encoding="utf-8") as f:
