@@ -336,7 +336,10 @@ def page(args, commands: Sequence[str]) -> str:
     lines += ["", f"as root, on {os.cpu_count()} CPU cores ({platform.machine()}, shared with other "
              f"jobs), {time.strftime('%Y-%m-%d')}. Data: MNIST, offline 10k test set "
              f"(`{os.path.relpath(args.data_dir, ROOT)}`), two-classes split. Raw logs: "
-             f"`docs/results/weak_links/`.", ""]
+             f"`docs/results/weak_links/`.", "",
+             "**Thresholds.** The paper measures bytes, not time over a link; its Table I threshold is 95 % on the "
+             "full 60k MNIST. With the offline 10k set we use 90 % and 93 %, as "
+             "[scaling.md](scaling.md) and [compression.md](compression.md) do.", ""]
     if os.path.exists(os.path.join(RESULTS, "accuracy_vs_time.png")):
         lines += ["![Mean accuracy against training time over each link, one line per algorithm and compressor "
                   "(seed 0)](weak_links/accuracy_vs_time.png)", "",
