@@ -139,16 +139,37 @@ def veth_phase(args) -> None:
         if finished(veth_dir(seed, rate, setting), veth_settings(args, seed, rate, setting)):
             continue
         port += 1
-        try:
-            ctx = wire_bytes.two_hosts("cocolwl")
-            a, b = ctx.__enter__()
-        except wire_bytes.NetnsUnavailable as e:
-            print(f"weak_links: skipping the veth phase: cannot emulate two hosts: {e}", file=sys.stderr)
+        if not on_fresh_hosts("the veth phase", lambda a, b: veth_run(args, a, b, seed, rate, setting, port)):
             return
-        try:
-            veth_run(args, a, b, seed, rate, setting, port)
-        finally:
-            ctx.__exit__(None, None, None)
+
+
+def on_fresh_hosts(phase: str, work) -> bool:
+    """`work(a, b)` on two fresh emulated hosts, removed afterwards (with anything still running in them).
+    False, with the reason printed, where this machine cannot create them."""
+    try:
+        ctx = wire_bytes.two_hosts("cocolwl")
+        a, b = ctx.__enter__()
+    except wire_bytes.NetnsUnavailable as e:
+        print(f"weak_links: skipping {phase}: cannot emulate two hosts: {e}", file=sys.stderr)
+        return False
+    try:
+        work(a, b)
+    finally:
+        ctx.__exit__(None, None, None)
+    return True
+
+
+def run_mnist_team(a: wire_bytes.Host, b: wire_bytes.Host, margs: List[str], port: int, time_limit: float) -> str:
+    """The 4-robot MNIST team across the two hosts; how it stopped (a failed node raises, naming it)."""
+    try:
+        results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
+                                      timeout=time_limit, cli=True)
+    except TimeoutError:
+        return f"time limit ({time_limit:g} s)"
+    bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
+    if bad:
+        raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
+    return "target or rounds"
 
 
 def veth_run(args, a: wire_bytes.Host, b: wire_bytes.Host, seed: int, rate: str, setting: str, port: int) -> None:
@@ -160,15 +181,7 @@ def veth_run(args, a: wire_bytes.Host, b: wire_bytes.Host, seed: int, rate: str,
         margs = mnist_args(setting, seed, args.rounds, args.eval_every, args.target, run, args.data_dir)
         print(f"== veth {rate} {setting} seed {seed}", flush=True)
         started = time.perf_counter()
-        stopped = "target or rounds"
-        try:
-            results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
-                                          timeout=args.time_limit, cli=True)
-            bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
-            if bad:
-                raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
-        except TimeoutError:
-            stopped = f"time limit ({args.time_limit:g} s)"
+        stopped = run_mnist_team(a, b, margs, port, args.time_limit)
         wall = time.perf_counter() - started
         _keep(run, out, {"rate": rate, "setting": setting, "seed": seed, "stopped": stopped, "wall_s": wall,
                          "netem": netem, "qdiscs": qdiscs})
@@ -207,42 +220,39 @@ def validate_phase(args) -> None:
     port = 29700
     for setting in args.settings:
         for link in [UNSHAPED] + list(args.rates):
-            out = validation_dir("gloo", link, setting)
-            settings = {"link": link, "setting": setting, "rounds": args.validate_rounds, "fresh_hosts": True}
-            if finished(out, settings):
+            if finished(validation_dir("gloo", link, setting), validation_settings(args, setting, link)):
                 continue
             port += 1
-            try:
-                ctx = wire_bytes.two_hosts("cocolwv")
-                a, b = ctx.__enter__()
-            except wire_bytes.NetnsUnavailable as e:
-                print(f"weak_links: skipping the validation: cannot emulate two hosts: {e}", file=sys.stderr)
+            if not on_fresh_hosts("the validation", lambda a, b: validation_run(args, a, b, setting, link, port)):
                 return
-            try:
-                if link != UNSHAPED:
-                    for h in (a, b):
-                        shape(h, link)
-                with tempfile.TemporaryDirectory() as tmp:
-                    run = os.path.join(tmp, "run")
-                    margs = mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run,
-                                       args.data_dir)
-                    print(f"== validate: gloo over {link}, {setting}", flush=True)
-                    started = time.perf_counter()
-                    results = wire_bytes.run_team([a, b], "examples/mnist.py", margs + ["--timeout", "60"], port,
-                                                  timeout=args.time_limit, cli=True)
-                    bad = [(k, rc, o) for k, (rc, o) in enumerate(results) if rc != 0]
-                    if bad:
-                        raise RuntimeError(f"node {bad[0][0]} exited with {bad[0][1]}:\n{bad[0][2][-3000:]}")
-                    _keep(run, out, {"link": link, "setting": setting})
-                mark_done(out, settings, time.perf_counter() - started)
-            finally:
-                ctx.__exit__(None, None, None)
         base = per_round(read_rows(validation_dir("gloo", UNSHAPED, setting)), "training_time")
         for rate in args.rates:
             own = per_round(read_rows(validation_dir("gloo", rate, setting)), "compute_seconds")
             for kind, compute in (("sim", base), ("sim-own-compute", own)):
                 if compute is not None:
                     validation_sim(args, setting, rate, kind, compute)
+
+
+def validation_run(args, a: wire_bytes.Host, b: wire_bytes.Host, setting: str, link: str, port: int) -> None:
+    """One short gloo run of the validation over `link` (UNSHAPED: no tbf)."""
+    if link != UNSHAPED:
+        for h in (a, b):
+            shape(h, link)
+    out = validation_dir("gloo", link, setting)
+    with tempfile.TemporaryDirectory() as tmp:
+        run = os.path.join(tmp, "run")
+        margs = mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run, args.data_dir)
+        print(f"== validate: gloo over {link}, {setting}", flush=True)
+        started = time.perf_counter()
+        stopped = run_mnist_team(a, b, margs, port, args.time_limit)
+        if not stopped.startswith("target"):
+            raise RuntimeError(f"the validation run over {link} ({setting}) hit the {stopped}")
+        _keep(run, out, {"link": link, "setting": setting})
+    mark_done(out, validation_settings(args, setting, link), time.perf_counter() - started)
+
+
+def validation_settings(args, setting: str, link: str) -> dict:
+    return {"link": link, "setting": setting, "rounds": args.validate_rounds, "fresh_hosts": True}
 
 
 def validation_sim(args, setting: str, rate: str, kind: str, compute: float) -> None:
