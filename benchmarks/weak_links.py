@@ -494,9 +494,9 @@ def validate_section(args) -> List[str]:
              "(`compute_seconds`: local steps only; while a robot waits on a slow link the others have the "
              "cores, so this is its uncontended compute). Seconds per round = training_time (or simulated_time) "
              "/ rounds.", "",
-             "| setting | unshaped s/round | link | measured s/round | simulated (unshaped round) | error | "
-             "simulated (shaped run's compute) | error |",
-             "|---|---:|---|---:|---:|---:|---:|---:|"]
+             "| setting | unshaped s/round | link | measured s/round | the 3-seed runs above | simulated (unshaped "
+             "round) | error | simulated (shaped run's compute) | error |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     errors: List[tuple] = []
     own_errors: List[tuple] = []
     link_bound: List[tuple] = []  # rows where the link, not the robots, sets the pace
@@ -515,7 +515,9 @@ def validate_section(args) -> List[str]:
                 if own - compute >= own / 2:  # the priced transfer is at least half the round
                     link_bound.append((abs(own / measured - 1), rate, setting))
             own_cells = "– | –" if own is None else f"{own:.3f} | {own / measured - 1:+.0%}"
-            lines.append(f"| {setting} | {base:.3f} | {rate} | {measured:.3f} | {simulated:.3f} | "
+            seeds = [per_round(r, "training_time") for r in _veth_runs(args, rate, setting) if r]
+            spread = stats(seeds, 3) if seeds else "–"
+            lines.append(f"| {setting} | {base:.3f} | {rate} | {measured:.3f} | {spread} | {simulated:.3f} | "
                          f"{simulated / measured - 1:+.0%} | {own_cells} |")
     for name, errs in (("the unshaped round", errors), ("the shaped run's compute", own_errors),
                        ("the shaped run's compute, rows where the priced transfer is at least half the round",
