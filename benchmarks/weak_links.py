@@ -260,19 +260,26 @@ def validation_sim(args, setting: str, rate: str, kind: str, compute: float) -> 
     out = validation_dir(kind, rate, setting)
     settings = {"rate": rate, "setting": setting, "rounds": args.validate_rounds,
                 "compute_time": round(compute, 6), "overhead": round(LINK_OVERHEAD, 4)}
+    simulated_job(f"validate: simulated {rate}, {setting} ({kind})", out, settings, {"rate": rate, "setting": setting},
+                  lambda tmp, run: ["--robots", "4", *mnist_args(setting, args.seeds[0], args.validate_rounds,
+                                                                 args.validate_rounds, 2.0, run, args.data_dir),
+                                    "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
+                                    "--link-overhead", f"{LINK_OVERHEAD:.4f}", "--compute-time", f"{compute:.6f}"])
+
+
+def simulated_job(title: str, out: str, settings: dict, info: dict, flags) -> None:
+    """One `examples/mnist.py --backend sim` run (`flags(tmp, run_dir)` gives its flags), kept in `out`
+    unless it already finished with `settings`."""
     if finished(out, settings):
         return
     with tempfile.TemporaryDirectory() as tmp:
         run = os.path.join(tmp, "run")
-        cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", "4", "--threads", "1",
-               *mnist_args(setting, args.seeds[0], args.validate_rounds, args.validate_rounds, 2.0, run, args.data_dir),
-               "--link-file", veth_link_file(rate, os.path.join(tmp, "veth.json")),
-               "--link-overhead", f"{LINK_OVERHEAD:.4f}", "--compute-time", f"{compute:.6f}"]
-        print(f"== validate: simulated {rate}, {setting} ({kind})", flush=True)
+        cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--threads", "1", *flags(tmp, run)]
+        print(f"== {title}", flush=True)
         started = time.perf_counter()
         subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
-        _keep(run, out, {"rate": rate, "setting": setting, "command": _shown(cmd)})
+        _keep(run, out, {**info, "command": _shown(cmd)})
     mark_done(out, settings, time.perf_counter() - started)
 
 
@@ -282,20 +289,11 @@ def teams_phase(args) -> None:
             out = os.path.join(RESULTS, "teams", f"n{n}", setting.replace(":", "-"))
             settings = {"n": n, "setting": setting, "rates": args.team_rates, "target": args.target,
                         "rounds": args.team_rounds}
-            if finished(out, settings):
-                continue
-            with tempfile.TemporaryDirectory() as tmp:
-                run = os.path.join(tmp, "run")
-                cmd = [sys.executable, "examples/mnist.py", "--backend", "sim", "--robots", str(n), "--threads", "1",
-                       "--topology", "random",
-                       *mnist_args(setting, 0, args.team_rounds, 20, args.target, run, args.data_dir),
-                       "--link-rate", *args.team_rates]
-                print(f"== teams N={n} {setting}", flush=True)
-                started = time.perf_counter()
-                subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True, text=True,
-                               env=dict(os.environ, OMP_NUM_THREADS="1"))
-                _keep(run, out, {"n": n, "setting": setting, "command": _shown(cmd)})
-            mark_done(out, settings, time.perf_counter() - started)
+            simulated_job(f"teams N={n} {setting}", out, settings, {"n": n, "setting": setting},
+                          lambda tmp, run: ["--robots", str(n), "--topology", "random",
+                                            *mnist_args(setting, 0, args.team_rounds, 20, args.target, run,
+                                                        args.data_dir),
+                                            "--link-rate", *args.team_rates])
 
 
 def _shown(cmd: Sequence[str]) -> str:
