@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import subprocess
+import tempfile
 import time
 
 
@@ -58,3 +60,25 @@ def mark_done(path: str, settings: dict, seconds: float, **extra) -> None:
     os.makedirs(path, exist_ok=True)
     with open(os.path.join(path, "done"), "w") as f:
         json.dump({"seconds": seconds, **extra, "settings": settings}, f)
+
+
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~])/(?:[\w.+-]+/)*[\w.+-]+")
+
+
+def portable(text: str, root: str) -> str:
+    """`text` with this machine's paths written so that a reader of the checkout `root` can use them:
+    temporary run directories as OUT/<name>, the home directory as ~, and paths in or beside the
+    checkout relative to it (../shared/data/...). Other absolute paths (/usr/...) stay as they are."""
+    tmp, home, near = tempfile.gettempdir(), os.path.expanduser("~"), os.path.dirname(os.path.abspath(root))
+
+    def shown(match: "re.Match[str]") -> str:
+        path = os.path.normpath(match.group(0))
+        if path.startswith(tmp + os.sep):
+            return "OUT/" + os.path.basename(path)
+        if path.startswith(near + os.sep) or path == near:
+            return os.path.relpath(path, root)
+        if path.startswith(home + os.sep):
+            return "~" + path[len(home):]
+        return match.group(0)
+
+    return _ABSOLUTE_PATH.sub(shown, text)

@@ -29,7 +29,6 @@ import json
 import os
 import platform
 import shlex
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -40,11 +39,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import wire_bytes  # noqa: E402
-from jobs import finished, mark_done  # noqa: E402
+from jobs import finished, mark_done, portable  # noqa: E402
 
 RESULTS = os.path.join(ROOT, "docs", "results", "weak_links")
 PAGE = os.path.join(ROOT, "docs", "results", "weak_links.md")
-DATA = os.path.join(ROOT, "..", "shared", "data", "mnist")
+DATA = os.path.join("..", "shared", "data", "mnist")  # relative to the checkout, where every run starts
 THRESHOLDS = (0.90, 0.93)
 # settings = algorithm:compression; the compressors are the best of docs/results/compression.md
 SETTINGS = ("cocol:none", "cocol:sign", "cocol:qsgd:4", "dinno:none", "dinno:qsgd:8", "dinno:sign")
@@ -119,14 +118,34 @@ def read_rows(run: str) -> List[dict]:
     return rows
 
 
+KEPT = ("config.json", "log.jsonl")
+
+
 def _keep(src: str, dst: str, extra: dict) -> None:
-    """Copy what the page needs (config and log, not the models) into the results tree."""
+    """Copy what the page needs (config and log, not the models) into the results tree, with this
+    machine's paths written relative to the checkout."""
     os.makedirs(dst, exist_ok=True)
-    for name in ("config.json", "log.jsonl"):
+    for name in KEPT:
         if os.path.exists(os.path.join(src, name)):
-            shutil.copy(os.path.join(src, name), os.path.join(dst, name))
+            with open(os.path.join(src, name), encoding="utf-8") as f:
+                text = portable(f.read(), ROOT)
+            with open(os.path.join(dst, name), "w", encoding="utf-8") as f:
+                f.write(text)
     with open(os.path.join(dst, "run.json"), "w", encoding="utf-8") as f:
         json.dump(extra, f, indent=1)
+
+
+def make_portable(results: str) -> None:
+    """Write the machine paths of runs kept before `_keep` rewrote them relative to the checkout."""
+    for folder, _, files in os.walk(results):
+        for name in files:
+            if name in KEPT:
+                path = os.path.join(folder, name)
+                with open(path, encoding="utf-8") as f:
+                    text = f.read()
+                if portable(text, ROOT) != text:
+                    with open(path, "w", encoding="utf-8") as f:
+                        f.write(portable(text, ROOT))
 
 
 def veth_phase(args) -> None:
@@ -298,17 +317,7 @@ def teams_phase(args) -> None:
 
 def _shown(cmd: Sequence[str]) -> str:
     """A command as the page shows it: paths relative to the checkout, temporary ones as placeholders."""
-    shown = []
-    for part in cmd:
-        part = str(part)
-        if part == sys.executable:
-            part = "python"
-        elif part.startswith(tempfile.gettempdir()):
-            part = "OUT/" + os.path.basename(part)
-        elif os.path.isabs(part):
-            part = os.path.relpath(part, ROOT)
-        shown.append(part)
-    return shlex.join(shown)
+    return shlex.join("python" if part == sys.executable else portable(str(part), ROOT) for part in cmd)
 
 
 # -- the page -------------------------------------------------------------------------------------------
@@ -343,7 +352,7 @@ def page(args, commands: Sequence[str]) -> str:
     lines += [f"- `{c}`" for c in commands]
     lines += ["", f"as root, on {os.cpu_count()} CPU cores ({platform.machine()}, shared with other "
              f"jobs), {time.strftime('%Y-%m-%d')}. Data: MNIST, offline 10k test set "
-             f"(`{os.path.relpath(args.data_dir, ROOT)}`), two-classes split. Raw logs: "
+             f"(`{args.data_dir}`), two-classes split. Raw logs: "
              f"`docs/results/weak_links/`.", "",
              "**Thresholds.** The paper measures bytes, not time over a link; its Table I threshold is 95 % on the "
              "full 60k MNIST. With the offline 10k set we use 90 % and 93 %, as "
@@ -608,12 +617,14 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
     ap.add_argument("--team-settings", nargs="+", default=["cocol:none", "cocol:sign", "dinno:none", "dinno:qsgd:8"])
     ap.add_argument("--team-rates", nargs="+", default=["1mbit", "10mbit"])
     ap.add_argument("--team-rounds", type=int, default=1000)
-    ap.add_argument("--data-dir", default=DATA)
+    ap.add_argument("--data-dir", default=None, help=f"MNIST directory (default: {DATA} beside the checkout)")
     ap.add_argument("--report-only", action="store_true")
     ap.add_argument("--produced-by", action="append", default=None, metavar="COMMAND",
                     help="a command that produced the stored runs, to print on the page (repeat for several; "
                          "default: this one)")
     args = ap.parse_args(argv)
+    # the runs start in the checkout: a --data-dir given from elsewhere is rewritten relative to it
+    args.data_dir = DATA if args.data_dir is None else os.path.relpath(os.path.abspath(args.data_dir), ROOT)
     if not args.report_only:
         if "veth" in args.phase:
             veth_phase(args)
@@ -621,6 +632,7 @@ def main(argv: Optional[Sequence[str]] = None) -> None:
             validate_phase(args)
         if "teams" in args.phase:
             teams_phase(args)
+    make_portable(RESULTS)
     this = list(sys.argv[1:] if argv is None else argv)
     shown = args.produced_by or ["python benchmarks/weak_links.py" + (" " + shlex.join(this) if this else "")]
     plot(args)
