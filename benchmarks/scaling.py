@@ -26,7 +26,7 @@ import psutil
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 from cocol_dist import report  # noqa: E402
-from jobs import finished, read_done, run_job, wall_seconds  # noqa: E402
+from jobs import finished, portable, read_done, run_job, wall_seconds  # noqa: E402
 
 ALGORITHMS = ["cocol", "dinno", "kgt", "dsgt"]
 # Table I of the paper: GB to 95 % accuracy (full 60k MNIST, 16-bit quantized messages)
@@ -134,7 +134,7 @@ def write_markdown(args):
                 break
         if cfg:
             break
-    source = cfg["data"]["source"] if cfg else "(no run finished yet)"
+    source = portable(cfg["data"]["source"], ROOT) if cfg else "(no run finished yet)"
     cmd = "python benchmarks/scaling.py " + " ".join(
         [f"--robots {' '.join(map(str, args.robots))}", f"--algorithms {' '.join(args.algorithms)}",
          f"--target {args.target}", f"--max-rounds {args.max_rounds}", f"--seed {args.seed}"]
