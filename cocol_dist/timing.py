@@ -19,11 +19,6 @@ TIME_FIELDS = ("wall_time", "evaluation_seconds", "training_time", "compute_seco
                "simulated_time", "simulated_times")
 
 
-def robot_counters(counter: Any) -> List[Any]:
-    """The per-robot ByteCounters behind an optimizer's counter (a simulated team has one per robot)."""
-    return list(getattr(counter, "robots", [counter]))
-
-
 class RunTimer:
     """Cumulative compute, communication and evaluation seconds of this process's robots; simulated time.
 
@@ -67,16 +62,16 @@ class RunTimer:
             for clock in self.clocks.values():
                 clock.advance(compute, sent, exchanges)
 
-    def _communication(self, optimizer: Any) -> float:
-        stats = getattr(optimizer, "stats", None)
-        return float(stats().get("communication_seconds", 0.0)) if callable(stats) else 0.0
+    @staticmethod
+    def _communication(optimizer: Any) -> float:
+        return float(optimizer.stats()["communication_seconds"])
 
     def _round_traffic(self, optimizer: Any):
         """Per robot, the algorithm bytes handed to each neighbour since the last round; and the round's
         number of sequential exchanges (messages per neighbour)."""
         sent: List[Dict[int, int]] = []
         exchanges = 1
-        for i, c in enumerate(robot_counters(optimizer.counter)):
+        for i, c in enumerate(optimizer.counter.robots):  # one ByteCounter per robot of this process
             now = dict(c.sent_to[ALGORITHM])
             delta = {j: b - self._sent[i].get(j, 0) for j, b in now.items() if b > self._sent[i].get(j, 0)}
             messages = c.messages_sent[ALGORITHM] - self._messages[i]

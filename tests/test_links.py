@@ -147,3 +147,29 @@ def test_link_flags_are_refused_where_there_is_no_simulated_team(mnist_dir, tmp_
         with pytest.raises(UsageError, match=re.escape(text)):
             runner.run(MNISTTask(), ["--split", "two-classes", "--rounds", "2", "--data-dir", str(mnist_dir),
                                      "--out", str(tmp_path / "x"), *extra])
+
+
+def test_a_resumed_team_continues_its_link_clocks(mnist_dir, tmp_path):
+    """The clocks are in the checkpoint: a team that crashed and resumed logs the simulated times of an
+    uninterrupted run (with --compute-time the clock does not depend on this machine's speed)."""
+    def argv(out):
+        return ["--backend", "sim", "--robots", "3", "--split", "two-classes", "--rounds", "8", "--eval-every", "2",
+                "--checkpoint-every", "2", "--resume", "--data-dir", str(mnist_dir), "--no-progress", "--out", str(out),
+                "--link-rate", "1mbit", "--compute-time", "0.25"]
+    runner.run(MNISTTask(), argv(tmp_path / "straight"))
+    session = runner.Session(MNISTTask(), runner.build_parser(MNISTTask()).parse_args(argv(tmp_path / "crashed")))
+    original = session.train_round
+
+    def crash_at_round_5():
+        if session.round == 5:
+            raise RuntimeError("simulated crash")
+        original()
+    session.train_round = crash_at_round_5
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        session.run()
+    session.log.close()
+    runner.run(MNISTTask(), argv(tmp_path / "crashed"))
+    straight, crashed = _rows(tmp_path / "straight"), _rows(tmp_path / "crashed")
+    assert [r["round"] for r in crashed] == [0, 2, 4, 6, 8]
+    assert [r["simulated_times"] for r in crashed] == [r["simulated_times"] for r in straight]
+    assert crashed[-1]["simulated_time"] > 8 * 0.25
