@@ -85,3 +85,25 @@ def run_group(worker, n, *args, timeout: float = 60.0, comm_timeout: float = 20.
     if errors:
         raise RankFailed(errors)
     return [reports[r]["result"] for r in range(n)]
+
+
+def crash_then_resume(task, argv, crash_at: int) -> str:
+    """Run `task` in this process until the training round `crash_at`, where it crashes (a stand-in for a
+    killed process), then run it again with the same flags (which must include --resume); returns the
+    run directory."""
+    import pytest
+
+    from cocol_dist import runner
+
+    session = runner.Session(task, runner.build_parser(task).parse_args(argv))
+    original = session.train_round
+
+    def failing():
+        if session.round == crash_at:
+            raise RuntimeError("simulated crash")
+        original()
+    session.train_round = failing
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        session.run()
+    session.log.close()
+    return runner.run(type(task)(), argv)

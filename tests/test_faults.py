@@ -16,7 +16,7 @@ from cocol_dist import runner
 from cocol_dist.errors import UsageError
 from cocol_dist.tasks.mnist import MNISTTask
 from cocol_dist.timing import TIME_FIELDS
-from harness import run_group
+from harness import crash_then_resume, run_group
 from synthetic import write_mnist_test_set
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -82,19 +82,7 @@ def test_a_killed_robot_restarts_from_the_common_checkpoint_and_the_run_is_uncha
 
 
 def _crash_then_resume(mnist_dir, out, crash_at):
-    argv = _flags(mnist_dir, out)[1:] + ["--backend", "sim", "--robots", "4"]
-    session = runner.Session(MNISTTask(), runner.build_parser(MNISTTask()).parse_args(argv))
-    original = session.train_round
-
-    def failing():
-        if session.round == crash_at:
-            raise RuntimeError("simulated crash")
-        original()
-    session.train_round = failing
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        session.run()
-    session.log.close()
-    return runner.run(MNISTTask(), argv)
+    return crash_then_resume(MNISTTask(), _flags(mnist_dir, out)[1:] + ["--backend", "sim", "--robots", "4"], crash_at)
 
 
 def test_simulated_team_resumes_from_its_checkpoint_without_duplicated_rows(mnist_dir, tmp_path):

@@ -10,6 +10,7 @@ from cocol_dist import links, runner
 from cocol_dist.errors import UsageError
 from cocol_dist.links import Link, LinkError, LinkModel, TeamClock, parse_delay, parse_rate
 from cocol_dist.tasks.mnist import MNISTTask
+from harness import crash_then_resume
 from synthetic import write_mnist_test_set
 
 
@@ -157,18 +158,7 @@ def test_a_resumed_team_continues_its_link_clocks(mnist_dir, tmp_path):
                 "--checkpoint-every", "2", "--resume", "--data-dir", str(mnist_dir), "--no-progress", "--out", str(out),
                 "--link-rate", "1mbit", "--compute-time", "0.25"]
     runner.run(MNISTTask(), argv(tmp_path / "straight"))
-    session = runner.Session(MNISTTask(), runner.build_parser(MNISTTask()).parse_args(argv(tmp_path / "crashed")))
-    original = session.train_round
-
-    def crash_at_round_5():
-        if session.round == 5:
-            raise RuntimeError("simulated crash")
-        original()
-    session.train_round = crash_at_round_5
-    with pytest.raises(RuntimeError, match="simulated crash"):
-        session.run()
-    session.log.close()
-    runner.run(MNISTTask(), argv(tmp_path / "crashed"))
+    crash_then_resume(MNISTTask(), argv(tmp_path / "crashed"), crash_at=5)
     straight, crashed = _rows(tmp_path / "straight"), _rows(tmp_path / "crashed")
     assert [r["round"] for r in crashed] == [0, 2, 4, 6, 8]
     assert [r["simulated_times"] for r in crashed] == [r["simulated_times"] for r in straight]
