@@ -68,7 +68,7 @@ LINK_TIMEOUT = 8.0  # --timeout of the link-down run: how long a robot waits for
 
 def test_a_link_that_stops_passing_traffic_ends_the_run_naming_the_neighbour_and_keeps_whole_files(hosts, tmp_path):
     """The veth taken down mid-run (no reset, packets just vanish, as when a radio goes out of range):
-    every robot stops within --timeout (plus start-up slack) with an error naming its silent neighbour;
+    every robot stops within --timeout (plus slack), a robot on each host names its silent neighbour,
     the log holds only whole rows and every checkpoint loads."""
     import json
     import subprocess
@@ -108,13 +108,16 @@ def test_a_link_that_stops_passing_traffic_ends_the_run_naming_the_neighbour_and
             if p.poll() is None:
                 os.killpg(p.pid, 9)
                 p.wait()
-    both = "\n".join(f"--- node {k} ---\n{o[-3000:]}" for k, o in enumerate(outputs))
+    errors = ["\n".join(line for line in o.splitlines() if line.startswith("error:")) for o in outputs]
+    both = "\n".join(f"--- node {k} ---\n{e}\n...\n{o[-2000:]}" for k, (e, o) in enumerate(zip(errors, outputs)))
     assert all(p.returncode != 0 for p in procs), both
     assert stopped_after < LINK_TIMEOUT + 30, both
-    # each rank's one cross-host neighbour on ring(4) with ranks 0,1 | 2,3: 0-3, 1-2
-    for rank, neighbour in ((0, 3), (1, 2), (2, 1), (3, 0)):
-        assert re.search(rf"error: NeighborTimeout: rank {rank}, round \d+: .*neighbour rank {neighbour}: it did "
-                         rf"not answer within {LINK_TIMEOUT:g} s", both), (rank, both)
+    # On each host a robot names its silent neighbour across the link (ring(4), ranks 0,1 | 2,3: 0-3 and
+    # 1-2). Not necessarily every robot: once one exits, its torchrun stops the others on that host.
+    for node, pairs in ((0, ((0, 3), (1, 2))), (1, ((2, 1), (3, 0)))):
+        assert any(re.search(rf"error: NeighborTimeout: rank {rank}, round \d+: .*neighbour rank {neighbour}: it "
+                             rf"did not answer within {LINK_TIMEOUT:g} s", errors[node])
+                   for rank, neighbour in pairs), both
     rows = [json.loads(line) for line in log.read_text().splitlines()]  # whole rows only
     assert [r["round"] for r in rows] == [5 * k for k in range(len(rows))]
     for robot in range(4):
