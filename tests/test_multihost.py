@@ -3,7 +3,7 @@
 Host A (10.231.7.1, node rank 0, ranks 0-1) and host B (10.231.7.2, node rank 1, ranks 2-3) reach each
 other only over the veth pair; GLOO_SOCKET_IFNAME makes gloo bind to it. The namespace set-up lives in
 benchmarks/wire_bytes.py (`two_hosts`, `run_team`). The second test takes the veth down mid-run and
-checks that every robot stops within --timeout naming its silent neighbour, with whole files. Needs root
+checks that every robot stops within --timeout, a robot on each host naming its silent neighbour. Needs root
 and iproute2 (CI runs as root and installs iproute2); elsewhere the test is skipped with the reason.
 """
 from __future__ import annotations
